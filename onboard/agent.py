@@ -366,6 +366,7 @@ class Agent:
         self._last_heartbeat_ns: int | None = None
         self._stale_gap_ns: int | None = None  # set by the mocap callback: a frame came after a stale gap
         self._last_cmd_ns: int | None = None
+        self._tick_now = False  # run a tick at the next loop pass and re-phase the 10 Hz clock to it
         self._cmd_seq = 0
         self._status_seq = 0
         self._cmd_pub: zenoh.Publisher | None = None
@@ -495,9 +496,10 @@ class Agent:
             self._drain_missions()
             now = self.clock.now_ns()
             self._check_deadlines(now)
-            if now >= next_tick or (self.options.tick_on_frame and self._slot.has_new):
+            rephase, self._tick_now = self._tick_now, False
+            if rephase or now >= next_tick or (self.options.tick_on_frame and self._slot.has_new):
                 self._tick(now)
-                if self.options.tick_on_frame:
+                if self.options.tick_on_frame or rephase:
                     next_tick = now + self.period_ns
                 else:
                     next_tick += self.period_ns
@@ -525,6 +527,11 @@ class Agent:
                 _log(self.robot.id, f"{transition} from {cmd.sender}")
                 if transition.new in (state.ESTOP, state.STOPPED):
                     self._send_zero(self.clock.now_ns(), self.machine.mode)  # at once, not at the next tick
+                if transition.new == state.ARMED:
+                    # Tick at once and re-phase the policy clock to the start: every robot's first policy step
+                    # then comes within transport time of the mission start (targets flee from it), not up
+                    # to one period later, and the fleet's ticks are in phase, as the training env's steps.
+                    self._tick_now = True
                 if self._status_pub is not None:
                     self._publish_status(self.clock.now_ns())
         with self._count_lock:

@@ -318,6 +318,26 @@ def test_agent_runs_the_policy_at_10_hz_and_reports_status_at_2_hz_or_more(agent
     assert last.malformed == 0 and last.auth_rejected == 0
 
 
+def test_a_start_runs_the_first_policy_tick_at_once_and_rephases_the_10_hz_clock_to_it(agent: Harness):
+    # Targets flee from the mission start: a robot that waited for its next 10 Hz tick would start up to one
+    # period late (HIL: 16-98 ms after the start, 86% success over 50 missions; ticking at once: 94%).
+    agent.feed_frames.set()
+    agent.feed_heartbeats.set()
+    time.sleep(0.3)  # fresh frames and heartbeats: the agent is ready when the start comes
+    for i in range(3):  # the old 10 Hz phase would pass a 40 ms bound 3 times in a row about 6% of the time
+        t_send = time.time_ns()
+        agent.send("start", f"m-{i}")
+        assert wait_until(lambda t=t_send: len(agent.commands.since(t)) >= 4, timeout_s=3.0), agent.log()
+        runs = [(t, c) for t, c in agent.commands.items() if t >= t_send and c.mode == "run"]
+        first = runs[0][0]
+        assert (first - t_send) * 1e-9 <= 0.04, agent.log()
+        # the next ticks follow the first one by whole periods (re-phased to the start)
+        second = runs[1][0]
+        assert 0.07 <= (second - first) * 1e-9 <= 0.13
+        agent.send("stop", f"m-{i}")
+        assert agent.wait_state("STOPPED", timeout_s=2.0)
+
+
 def test_stale_mocap_puts_the_agent_in_hold_within_one_tick_and_fresh_mocap_resumes(agent: Harness):
     agent.run_mission()
     agent.feed_frames.clear()
