@@ -55,6 +55,13 @@ def register(sub, fmt) -> None:
         action="store_true",
         help="ONNX actors sample actions from the policy instead of the argmax",
     )
+    p.add_argument(
+        "--robot-lag-s",
+        type=_nonneg_float,
+        default=0.0,
+        help="robots follow the MPE velocity through a first-order lag of this time constant [s], like the\n"
+        "sim plant's bases (0: the paper's MPE dynamics)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(func=_eval)
 
@@ -82,6 +89,7 @@ def register(sub, fmt) -> None:
     r.add_argument("-o", "--output", default="episode.png")
     r.set_defaults(func=_render)
     _register_plant(sim_sub, fmt)
+    _register_lockstep(sim_sub, fmt)
 
     h = sub.add_parser(
         "hil",
@@ -148,6 +156,66 @@ def _occlusion(text: str) -> tuple[str, float, float]:
             f"expected BODY@START+DURATION in seconds, e.g. r2@3+0.5, got {text!r}"
         ) from None
     return (body, start_s, duration_s)
+
+
+def _register_lockstep(sim_sub, fmt) -> None:
+    p = sim_sub.add_parser(
+        "lockstep",
+        help="the onboard pipeline on the pymunk plant in one process: S% without zenoh, in seconds",
+        formatter_class=fmt,
+        description=(
+            "Fly HIL's missions without transport: every 0.1 s of plant time, the true plant state goes\n"
+            "through the agent's own frame reader, observation, ONNX actor, velocity setpoint and safety\n"
+            "layer, and the plant advances (sim/lockstep.py). Episode i starts where `meca hil --seed SEED`'s\n"
+            "mission i starts. Splits the gap between `meca eval` and `meca hil` into the plant's part (this)\n"
+            "and the part of transport, timing and state estimation (the rest)."
+        ),
+        epilog="examples:\n  meca sim lockstep --episodes 300 --seed 2\n"
+        "  meca sim lockstep --motor-tau-s 0.001 --shield off --json",
+    )
+    p.add_argument(
+        "--fleet", default="deploy/fleet.yaml", metavar="PATH", help="fleet file (default: %(default)s)"
+    )
+    p.add_argument(
+        "--mission", default="deploy/mission.yaml", metavar="PATH", help="mission file (default: %(default)s)"
+    )
+    p.add_argument("--model", metavar="PATH", help="ONNX actor (default: the mission's model)")
+    p.add_argument("--episodes", type=_positive, default=100, help="episodes (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2, help="start positions of `meca hil --seed` (default: 2)")
+    p.add_argument("--motor-tau-s", type=_pos_float, default=0.05, help="the plant's motor lag [s]")
+    p.add_argument(
+        "--shield",
+        choices=("mission", "on", "off"),
+        default="mission",
+        help="collision shield (default: the mission's)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_lockstep)
+
+
+def _lockstep(args) -> int:
+    import json
+    from pathlib import Path
+
+    from onboard.config import load_fleet, load_mission
+    from sim.lockstep import lockstep_eval, result_json
+    from sim.plant import PlantParams
+
+    fleet, mission = load_fleet(args.fleet), load_mission(args.mission)
+    model = Path(args.model) if args.model else mission.model
+    shield = None if args.shield == "mission" else args.shield == "on"
+    res = lockstep_eval(
+        fleet, mission, model, args.episodes, args.seed, PlantParams(motor_tau_s=args.motor_tau_s), shield
+    )
+    out = result_json(res, model=str(model), motor_tau_s=args.motor_tau_s, shield=args.shield)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    mel = "-" if res.mel_s is None else f"{res.mel_s:.2f} s"
+    print(f"lockstep: {model.name}, {res.episodes} episodes from meca hil --seed {args.seed}")
+    print(f"  S% ({mission.success}) {100 * res.success_rate:.1f}   MEL {mel}   contacts {res.contacts}")
+    print(f"  failed seeds: {out['failed_seeds']}")
+    return 0
 
 
 def _register_plant(sim_sub, fmt) -> None:
@@ -316,6 +384,7 @@ def _eval(args) -> int:
                     args.episodes,
                     args.seeds,
                     on_progress=tick,
+                    robot_lag_s=args.robot_lag_s,
                     sample=args.sample,
                 )
             )

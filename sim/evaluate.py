@@ -80,6 +80,7 @@ def evaluate(
     pads: tuple[int, int, int] | None = None,
     on_progress: Callable[[int], None] | None = None,
     sample: bool = False,
+    robot_lag_s: float = 0.0,
 ) -> EvalResult:
     """Run `episodes` episodes for each of `seeds` seeds; every env slot contributes exactly one episode.
 
@@ -98,6 +99,7 @@ def evaluate(
             target_speed=target_speed,
             seed=10_000 + seed,
             pads=pads,
+            robot_lag_s=robot_lag_s,
         )
         obs = env.reset()
         finished = np.zeros(episodes, bool)

@@ -24,6 +24,7 @@ from onboard.observation import build_observations
 from onboard.spec import (
     ACCEL_MPS2,
     B_MIN,
+    DT_S,
     N_ACTIONS,
     OBSTACLE_RADIUS_M,
     ROBOT_MAX_SPEED_MPS,
@@ -113,6 +114,12 @@ class VecEnv:
     sim.escape.ESCAPE_RULES. success_criterion: "paper" or "strict", the one that ends an episode (both are
     always reported). The env draws from one numpy Generator seeded with `seed`: the same seed and the same
     actions give the same episodes.
+
+    robot_lag_s (not in the paper; 0, the default, is MPE exactly): a float, or one per env slot, the time
+    constant [s] of a first-order lag between each step's MPE velocity and the robot's motion, like the
+    pymunk plant's bases (`sim.plant`, `motor_tau_s`). The position then moves by the exact integral of the
+    lagged velocity, and the observed velocity, from which the next MPE update starts, is the lagged one (as
+    the onboard agent's `spec.velocity_setpoint` starts from the mocap velocity).
     """
 
     def __init__(
@@ -127,6 +134,7 @@ class VecEnv:
         escape: str = "voronoi_vertex",
         success_criterion: str = "paper",
         t_max: int = T_MAX_STEPS,
+        robot_lag_s: float | Sequence[float] | np.ndarray = 0.0,
     ) -> None:
         if n_envs < 1 or n_robots < 1 or n_targets < 1 or n_obstacles < 0:
             raise ValueError("need n_envs, n_robots, n_targets >= 1 and n_obstacles >= 0")
@@ -136,6 +144,16 @@ class VecEnv:
             )
         if t_max < 1:
             raise ValueError(f"t_max must be >= 1 step, got {t_max}")
+        lag = np.broadcast_to(np.asarray(robot_lag_s, dtype=np.float64), (n_envs,)).copy()
+        if not np.all(np.isfinite(lag)) or lag.min() < 0.0:
+            raise ValueError(f"robot_lag_s must be finite and >= 0, got {robot_lag_s}")
+        self.robot_lag_s = lag  # (n_envs,) [s]
+        # Per env: fraction of a velocity step the base has not made at the end of a step, and the position
+        # it has not covered per m/s of that step (0, 0 without a lag: the MPE update exactly).
+        with np.errstate(divide="ignore"):
+            self._lag_decay = np.where(lag > 0.0, np.exp(-DT_S / np.where(lag > 0.0, lag, 1.0)), 0.0)
+        self._lag_shortfall = lag * (1.0 - self._lag_decay)
+        self._lagged = bool(lag.max() > 0.0)
         self.n_envs, self.n_robots, self.n_targets, self.n_obstacles = (
             n_envs,
             n_robots,
@@ -314,6 +332,14 @@ class VecEnv:
 
         # 2. Physics, then the targets' box.
         pos, vel = self._physics.step(self._pos, self._vel, self._force, self._max_speed)
+        if self._lagged:
+            # The base tracks the step's MPE velocity (its setpoint) through a first-order lag (sim.plant's
+            # motor model): exact integration over the step from the velocity it had.
+            v0, v_set = self._vel[:, self._rs], vel[:, self._rs]
+            pos[:, self._rs] = (
+                self._pos[:, self._rs] + v_set * DT_S - (v_set - v0) * self._lag_shortfall[:, None, None]
+            )
+            vel[:, self._rs] = v_set + (v0 - v_set) * self._lag_decay[:, None, None]
         self._pos[...] = pos
         self._vel[...] = vel
         tp, tv = confine_to_box(self._pos[:, self._ts], self._vel[:, self._ts], TARGET_CENTRE_HALF_M)

@@ -221,3 +221,25 @@ def test_bench_reports_throughput_per_batch():
     rows = run_env_bench(batches=(1, 4), seconds=0.05)
     assert [r["batch"] for r in rows] == [1, 4]
     assert all(r["agent_steps_per_s"] > 0 and r["steps"] > 0 for r in rows)
+
+
+def test_robot_lag_zero_is_mpe_and_a_lag_follows_the_plants_first_order_motor():
+    a = _rollout(VecEnv(4, 6, 2, 2, target_speed=0.4, seed=5, t_max=10), 15, seed=2)
+    b = _rollout(VecEnv(4, 6, 2, 2, target_speed=0.4, seed=5, t_max=10, robot_lag_s=[0.0] * 4), 15, seed=2)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    # From rest, action 1 (+x) asks MPE for v = a dt = 0.5 m/s over the step; a base with time constant tau
+    # reaches 0.5 (1 - e^(-dt/tau)) and covers 0.5 dt - 0.5 tau (1 - e^(-dt/tau)), as sim.plant's motor model.
+    tau = np.array([0.0, 0.02, 0.05])
+    env = VecEnv(3, 6, 2, 2, target_speed=0.0, seed=1, robot_lag_s=tau)
+    env.reset()
+    p0 = env.world.robot_pos.copy()
+    actions = np.zeros((3, 6), dtype=np.int64)
+    actions[:, 0] = 1
+    env.step(actions)
+    decay = np.where(tau > 0, np.exp(-0.1 / np.maximum(tau, 1e-9)), 0.0)
+    np.testing.assert_allclose(env.world.robot_vel[:, 0, 0], 0.5 * (1 - decay), atol=1e-9)
+    moved = env.world.robot_pos[:, 0, 0] - p0[:, 0, 0]
+    np.testing.assert_allclose(moved, 0.5 * 0.1 - 0.5 * tau * (1 - decay), atol=1e-9)
+    with pytest.raises(ValueError, match="robot_lag_s"):
+        VecEnv(2, 6, 2, 2, robot_lag_s=-0.01)

@@ -1,0 +1,150 @@
+"""Lockstep plant evaluation: the onboard pipeline on the pymunk plant, in one process, without zenoh.
+
+`meca sim lockstep` answers "how much of the HIL-vs-eval gap is the plant?" in seconds instead of minutes.
+Episode i starts the plant from seed `seed * 10000 + i`, the start positions of `meca hil --seed SEED`'s
+mission i, then every policy period (0.1 s of plant time):
+
+  true plant state -> MocapFrame (positions and true velocities, no noise, no latency) -> the agent's own
+  FrameReader -> observation -> the ONNX actor (all robots in one batch) -> `spec.velocity_setpoint` from the
+  measured velocity -> the robot's SafetyLayer (mission.yaml; the shield can be switched) -> plant command
+
+and the plant advances 0.1 s. The mission's success test runs every `check_period_s` (0.01 s, a mocap frame
+at 100 Hz, as the ground station checks the live stream), with the dynamic assignment of sim.task; an episode
+ends on success or at the mission's time limit. What this leaves out of HIL, on purpose: transport and
+scheduling delays, the bridge's velocity estimate and the agents' unsynchronized ticks, so a gap that
+remains between this and `meca hil` comes from those.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from onboard import protocol, spec
+from onboard.agent import FrameReader
+from onboard.config import FleetConfig, MissionConfig
+from onboard.model import PolicyModel
+from onboard.safety import SafetyLayer, SafetyLimits
+from sim.plant import Plant, PlantParams, Scene
+from sim.task import Assigner, success
+
+__all__ = ["HIL_SEED_STRIDE", "LockstepResult", "lockstep_eval", "result_json"]
+
+HIL_SEED_STRIDE = 10_000  # sim.hil: mission m of `--seed S` resets the plant with seed S * 10000 + m
+
+
+@dataclass(frozen=True)
+class LockstepResult:
+    episodes: int
+    success_rate: float
+    mel_s: float | None  # mean time to success of the successful episodes [s]
+    contacts: dict[str, int]
+    per_episode: list[dict]
+
+
+def lockstep_eval(
+    fleet: FleetConfig,
+    mission: MissionConfig,
+    model_path: Path,
+    episodes: int,
+    seed: int,
+    params: PlantParams | None = None,
+    shield: bool | None = None,
+    check_period_s: float = 0.01,
+) -> LockstepResult:
+    """Run `episodes` lockstep episodes from the start positions of `meca hil --seed SEED` (module doc).
+
+    shield: None keeps the mission's `safety.collision_shield`, True / False overrides it.
+    """
+    seed0 = seed * HIL_SEED_STRIDE
+    if shield is not None:
+        mission = dataclasses.replace(
+            mission, safety=dataclasses.replace(mission.safety, collision_shield=shield)
+        )
+    robots = [r for r in fleet.robots if r.enabled]
+    scene = Scene.from_configs(fleet, mission)
+    plant = Plant(scene, params, seed=seed0)
+    model = PolicyModel(model_path)
+    pads = model.pads
+    readers = [FrameReader(r, fleet, mission) for r in robots]
+    n, k = len(robots), len(scene.targets)
+    assigner = Assigner(n, k, spec.B_MIN)
+    period = mission.policy_period_s
+    steps = mission.time_limit_steps
+    sub = max(1, round(period / check_period_s))
+    names = [*(r.id for r in robots), *(t.id for t in mission.targets)]
+    kinds = ["robot"] * n + ["target"] * k
+    per = []
+    for ep in range(episodes):
+        plant.reset(seed=seed0 + ep)
+        plant.set_targets_active(True)
+        layers = [SafetyLayer(SafetyLimits.from_config(mission, r)) for r in robots]
+        t0 = plant.time_s
+        done_at = None
+        for step in range(steps):
+            pos, vel = plant.state()
+            frame = protocol.MocapFrame(
+                seq=step,
+                t_ns=round(plant.time_s * 1e9),
+                bodies=tuple(
+                    protocol.MocapBody(nm, kd, (float(p[0]), float(p[1])))
+                    for nm, kd, p in zip(names, kinds, pos, strict=True)
+                ),
+            )
+            velocities = {nm: (float(v[0]), float(v[1])) for nm, v in zip(names, vel, strict=True)}
+            views = []
+            for reader in readers:
+                view, why = reader.read(frame, velocities)
+                if view is None:
+                    raise RuntimeError(why)
+                views.append(view)
+            obs = [v.observation(v.pads(pads)) for v in views]
+            batch = {key: np.stack([o[key] for o in obs]) for key in obs[0]}
+            actions = model.act_batch(batch)
+            for i, (r, view, layer) in enumerate(zip(robots, views, layers, strict=True)):
+                v_policy = spec.velocity_setpoint(view.ego_v, int(actions[i]))
+                safe = layer.apply(v_policy, view.ego_p, view.neighbors, v_self_mps=view.ego_v)
+                plant.set_command(r.id, safe.velocity_mps, "run")
+            for j in range(sub):
+                plant.advance_to(t0 + (step * sub + j + 1) * period / sub)
+                p, _ = plant.state()
+                rp, tp = p[None, :n], p[None, n:]
+                if success(rp, tp, assigner(rp, tp), mission.success)[0]:
+                    done_at = plant.time_s - t0
+                    break
+            if done_at is not None:
+                break
+        per.append(
+            {
+                "seed": seed0 + ep,
+                "success": done_at is not None,
+                "time_s": done_at,
+                "contacts": dict(plant.contact_counts),
+            }
+        )
+    ok = [e for e in per if e["success"]]
+    contacts: dict[str, int] = {}
+    for e in per:
+        for key, c in e["contacts"].items():
+            contacts[key] = contacts.get(key, 0) + c
+    return LockstepResult(
+        episodes=episodes,
+        success_rate=len(ok) / episodes,
+        mel_s=(sum(e["time_s"] for e in ok) / len(ok)) if ok else None,
+        contacts=contacts,
+        per_episode=per,
+    )
+
+
+def result_json(res: LockstepResult, **extra) -> dict:
+    return {
+        **extra,
+        "episodes": res.episodes,
+        "success_rate": res.success_rate,
+        "mel_s": res.mel_s,
+        "contacts": res.contacts,
+        "failed_seeds": [e["seed"] for e in res.per_episode if not e["success"]],
+    }
