@@ -27,6 +27,9 @@ class StageConfig:
     # or the previous stage, and an untrained critic's advantages would only add noise to it)
     mix_previous: float = 0.0  # fraction of env slots that keep replaying the earlier stages' speeds, so the
     # final model still handles every speed of the curriculum (one model is evaluated at all four)
+    robot_lag_max_s: float = 0.0  # domain randomization (not in the paper): each env slot of the stage gets a
+    # base lag drawn uniformly in [0, this] [s] (sim.vecenv `robot_lag_s`, like the plant's motor_tau_s), in
+    # training and in the stage's greedy evaluations; 0: the paper's MPE dynamics
 
 
 @dataclass(frozen=True)

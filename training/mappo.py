@@ -175,7 +175,15 @@ class Trainer:
             target_speed=self.stage_speeds(stage, c.n_envs),
             seed=c.seed * 1000 + stage * 17 + seed_offset,
             pads=self.pads,
+            robot_lag_s=self.stage_lags(stage, c.n_envs, c.seed * 1000 + stage * 17 + seed_offset),
         )
+
+    def stage_lags(self, stage: int, n: int, seed: int) -> np.ndarray:
+        """Base lag [s] of each of `n` env slots: uniform in [0, robot_lag_max_s] (all 0 without one)."""
+        hi = self.cfg.stages[stage].robot_lag_max_s
+        if hi <= 0.0:
+            return np.zeros(n)
+        return np.random.default_rng([seed, 7]).uniform(0.0, hi, size=n)
 
     def _env_step(self, actions: np.ndarray):
         """Step the env; return (obs, reward used for training, paper reward, done, info)."""
@@ -456,9 +464,13 @@ class Trainer:
 
     # --- evaluation --------------------------------------------------------------------------------------
     @torch.no_grad()
-    def greedy_success(self, target_speed, episodes: int, seed: int = 12345) -> tuple[float, float]:
-        """Greedy success rates (paper, strict) over `episodes` episodes; target_speed: a float or one per slot."""
+    def greedy_success(
+        self, target_speed, episodes: int, seed: int = 12345, robot_lag_s=0.0
+    ) -> tuple[float, float]:
+        """Greedy success rates (paper, strict) over `episodes` episodes; target_speed and robot_lag_s: a float
+        or one per slot."""
         env = VecEnv(
+            robot_lag_s=robot_lag_s,
             n_envs=episodes,
             n_robots=self.cfg.n_robots,
             n_targets=self.cfg.n_targets,
@@ -609,7 +621,11 @@ class Trainer:
             every = 10 if phase == "ppo" else 1
             last_dagger = phase == "dagger" and s.stage_dagger == stage.dagger_iters
             if c.eval_episodes > 0 and (s.global_update % every == 0 or last_dagger):
-                g, _ = self.greedy_success(self.stage_speeds(s.stage, c.eval_episodes), c.eval_episodes)
+                g, _ = self.greedy_success(
+                    self.stage_speeds(s.stage, c.eval_episodes),
+                    c.eval_episodes,
+                    robot_lag_s=self.stage_lags(s.stage, c.eval_episodes, 12345),
+                )
                 row["greedy_success"] = g
                 row["greedy_collision"] = self.last_eval_collision
                 s.history.append((s.global_update, s.stage, g))

@@ -73,3 +73,15 @@ def test_dagger_fits_the_movement_model_only_when_asked(tmp_path):
     for name, p in tr_off.actor.named_parameters():
         if id(p) in moved:
             assert torch.equal(p.detach(), init[name]), f"{name} changed without train_movement"
+
+
+def test_a_stage_with_robot_lag_randomizes_the_base_lag_per_env_slot(tmp_path):
+    stages = (
+        StageConfig(target_speed=0.0, updates=1),
+        StageConfig(target_speed=0.4, updates=1, robot_lag_max_s=0.08),
+    )
+    tr = Trainer(_tiny(stages=stages, eval_episodes=0), tmp_path)
+    assert not tr._make_env(0).robot_lag_s.any()  # the paper's dynamics where the stage has no lag
+    lags = tr._make_env(1).robot_lag_s
+    assert lags.shape == (16,) and lags.min() >= 0.0 and lags.max() <= 0.08 and len(set(lags)) == 16
+    assert (tr.stage_lags(1, 16, 5) == tr.stage_lags(1, 16, 5)).all()  # seeded
