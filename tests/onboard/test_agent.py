@@ -320,7 +320,7 @@ def test_agent_runs_the_policy_at_10_hz_and_reports_status_at_2_hz_or_more(agent
 
 def test_a_start_runs_the_first_policy_tick_at_once_and_rephases_the_10_hz_clock_to_it(agent: Harness):
     # Targets flee from the mission start: a robot that waited for its next 10 Hz tick would start up to one
-    # period late (HIL: 16-98 ms after the start, 86% success over 50 missions; ticking at once: 94%).
+    # period late (HIL flights before this: first commands 16-98 ms after the start).
     agent.feed_frames.set()
     agent.feed_heartbeats.set()
     time.sleep(0.3)  # fresh frames and heartbeats: the agent is ready when the start comes
