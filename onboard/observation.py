@@ -11,6 +11,8 @@ Numpy only: this module runs on the robot.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from onboard.spec import (
@@ -127,26 +129,50 @@ def build_observation(
     op = np.asarray(obstacle_pos, dtype=np.float64).reshape(-1, 2)
     if rv.shape != rp.shape or tv.shape != tp.shape:
         raise ValueError("velocity arrays must match their position arrays")
-
-    ego_p, ego_v = p.reshape(1, 1, 2), v.reshape(1, 1, 2)
-    robots, robots_mask = _slots(
-        rp[None], rv[None], _as_valid(robot_valid, (len(rp),))[None], ego_p, ego_v, r_pad
-    )
-    targets, targets_mask = _slots(
-        tp[None], tv[None], _as_valid(target_valid, (len(tp),))[None], ego_p, ego_v, k_pad
-    )
-    obstacles, obstacles_mask = _slots(
-        op[None], None, _as_valid(obstacle_valid, (len(op),))[None], ego_p, ego_v, l_pad
-    )
+    ego = (float(p[0]), float(p[1]), float(v[0]), float(v[1]))
+    robots, robots_mask = _slots_one(ego, rp, rv, _as_valid(robot_valid, (len(rp),)), r_pad)
+    targets, targets_mask = _slots_one(ego, tp, tv, _as_valid(target_valid, (len(tp),)), k_pad)
+    obstacles, obstacles_mask = _slots_one(ego, op, None, _as_valid(obstacle_valid, (len(op),)), l_pad)
     return {
         "ego": np.concatenate([p, v]).astype(np.float32),
-        "robots": robots[0, 0],
-        "robots_mask": robots_mask[0, 0],
-        "targets": targets[0, 0],
-        "targets_mask": targets_mask[0, 0],
-        "obstacles": obstacles[0, 0],
-        "obstacles_mask": obstacles_mask[0, 0],
+        "robots": robots,
+        "robots_mask": robots_mask,
+        "targets": targets,
+        "targets_mask": targets_mask,
+        "obstacles": obstacles,
+        "obstacles_mask": obstacles_mask,
     }
+
+
+def _slots_one(
+    ego: tuple[float, float, float, float],
+    src_pos: np.ndarray,
+    src_vel: np.ndarray | None,
+    valid: np.ndarray,
+    pad: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`_slots` for one viewer in plain floats (the robot's per-tick call: a handful of entities, where numpy's
+    per-call cost dominated, ~230 us a tick). The same float64 arithmetic (difference, then sqrt(dx dx +
+    dy dy)), the same visibility test and the same stable order, so the same float32 numbers;
+    tests/onboard/test_observation.py checks it against the batched form."""
+    feat = 2 if src_vel is None else 4
+    slots = np.zeros((pad, feat), dtype=np.float32)
+    mask = np.zeros(pad, dtype=np.float32)
+    if pad <= 0 or len(src_pos) == 0:
+        return slots, mask
+    px, py, vx, vy = ego
+    shown = []
+    for j, ((x, y), ok) in enumerate(zip(src_pos.tolist(), valid.tolist(), strict=True)):
+        dx, dy = x - px, y - py
+        dist = math.sqrt(dx * dx + dy * dy)
+        if ok and dist <= VISUAL_RADIUS_M:
+            shown.append((dist, j, dx, dy))
+    shown.sort(key=lambda e: e[0])  # stable: equal distances keep index order
+    vel = src_vel.tolist() if src_vel is not None else None
+    for s, (_, j, dx, dy) in enumerate(shown[:pad]):
+        slots[s] = (dx, dy) if vel is None else (dx, dy, vel[j][0] - vx, vel[j][1] - vy)
+        mask[s] = 1.0
+    return slots, mask
 
 
 def build_observations(

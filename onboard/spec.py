@@ -6,6 +6,8 @@ ONNX model, and the agent refuses a model whose stamp differs from `OBS_LAYOUT_V
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 # --- Physics of the training environment (openai/multiagent-particle-envs core.py, paper IV-A) ---------------
@@ -43,12 +45,31 @@ def velocity_setpoint(v_mps: np.ndarray, action: np.ndarray | int) -> np.ndarray
     v_mps: (..., 2) current velocity [m/s, world frame]; action: (...) discrete action index.
     The robot uses this to turn the policy's discrete action into the setpoint it sends to its base.
     """
+    if isinstance(action, (int, np.integer)) and len(v_mps) == 2 and np.ndim(v_mps) == 1:
+        return _velocity_setpoint_one(float(v_mps[0]), float(v_mps[1]), int(action))
     v = np.asarray(v_mps, dtype=np.float64)
     a = ACTION_DIRECTIONS[np.asarray(action)] * (ACCEL_MPS2 / MASS_KG)
     v_new = (1.0 - DAMPING) * v + a * DT_S
     speed = np.linalg.norm(v_new, axis=-1, keepdims=True)
     scale = np.where(speed > ROBOT_MAX_SPEED_MPS, ROBOT_MAX_SPEED_MPS / np.maximum(speed, 1e-12), 1.0)
     return v_new * scale
+
+
+_ACTION_ACCEL = tuple(
+    (float(x) * ACCEL_MPS2 / MASS_KG, float(y) * ACCEL_MPS2 / MASS_KG) for x, y in ACTION_DIRECTIONS
+)
+
+
+def _velocity_setpoint_one(vx: float, vy: float, action: int) -> np.ndarray:
+    """velocity_setpoint of one robot in plain floats (the agent's per-tick call; numpy on 2-vectors costs
+    ~60 us a call, this ~4 us). The same arithmetic; the norm may differ from np.linalg.norm by an ulp."""
+    ax, ay = _ACTION_ACCEL[action]
+    nx, ny = (1.0 - DAMPING) * vx + ax * DT_S, (1.0 - DAMPING) * vy + ay * DT_S
+    speed = math.sqrt(nx * nx + ny * ny)
+    if speed > ROBOT_MAX_SPEED_MPS:
+        scale = ROBOT_MAX_SPEED_MPS / max(speed, 1e-12)
+        nx, ny = nx * scale, ny * scale
+    return np.array((nx, ny))
 
 
 # --- Observation layout (DESIGN section 3) --------------------------------------------------------------------
