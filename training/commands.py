@@ -69,6 +69,13 @@ def register(sub: argparse._SubParsersAction, formatter_class: type) -> None:
         metavar=("R", "K", "L"),
         help="training pads (other robots, targets, obstacles) when the checkpoint lacks its 'pads' part",
     )
+    p.add_argument(
+        "--graph",
+        choices=("auto", "fused", "reference"),
+        default="auto",
+        help="fused: the same function in fewer ONNX nodes (training/fused.py, arch rg), checked against\n"
+        "the reference; reference: the actor's forward as written; auto (default): fused where possible",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_export)
 
@@ -138,7 +145,9 @@ def _export(args: argparse.Namespace) -> int:
     if args.pads is not None:
         pads = dict(zip(("robots", "targets", "obstacles"), args.pads, strict=True))
     manifest = None if args.no_manifest else args.manifest
-    result = export_checkpoint(args.checkpoint, args.output, manifest=manifest, name=args.name, pads=pads)
+    result = export_checkpoint(
+        args.checkpoint, args.output, manifest=manifest, name=args.name, pads=pads, graph=args.graph
+    )
     if args.json:
         print(
             json.dumps(

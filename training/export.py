@@ -40,6 +40,9 @@ from onboard.model import (
 from training.networks import Actor
 
 OPSET = 17
+GRAPHS = ("auto", "fused", "reference")
+# The fused graph vs the reference, relative to the outputs' magnitude: float32 sums in another order.
+FUSED_RTOL = 1e-5
 # Tolerance of the check that onnxruntime reproduces torch right after export (float32 arithmetic).
 _VERIFY_ATOL = 1e-4
 _MANIFEST_HEADER = (
@@ -126,21 +129,31 @@ def export_onnx(
     pads: Mapping[str, int],
     train_config: Mapping[str, Any] | None = None,
     verify: bool = True,
+    graph: str = "auto",
 ) -> dict[str, str]:
     """Write `actor` to `path` as ONNX with the contract's names, dynamic axes and metadata; return that.
 
     pads: {"robots": R, "targets": K, "obstacles": L}, the padded sizes used in training (stamped, not
     imposed: the graph accepts any sizes). verify: run the file in onnxruntime on random observations at twice
-    the pads and compare with torch.
+    the pads and compare with torch. graph: "reference" exports `Actor.outputs_flat` as written; "fused" the
+    same function with fewer ONNX nodes (training/fused.py; arch "rg" only), checked against the reference;
+    "auto" (default): fused where the actor has one.
     """
     import onnx
+
+    from training.fused import FusedPolicy, supports_fused
 
     missing = [k for k in METADATA_PADS if k not in pads]
     if missing:
         raise ValueError(f"pads lacks {missing}")
+    if graph not in GRAPHS:
+        raise ValueError(f"graph must be one of {GRAPHS}, got {graph!r}")
+    if graph == "auto":
+        graph = "fused" if supports_fused(actor) else "reference"
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    wrapper = OnnxPolicy(actor)
+    reference = OnnxPolicy(actor)
+    wrapper = FusedPolicy(actor) if graph == "fused" else reference
     # Trace at sizes distinct from each other and from 1, so no axis gets specialised to a broadcast.
     trace_pads = {"robots": 5, "targets": 3, "obstacles": 4}
     args = tuple(torch.from_numpy(x) for x in example_inputs(2, trace_pads).values())
@@ -169,6 +182,7 @@ def export_onnx(
             )
         model = onnx.load(tmp)
         meta = build_metadata(actor, pads, train_config)
+        meta["graph"] = graph
         del model.metadata_props[:]
         for key, value in meta.items():
             model.metadata_props.add(key=key, value=value)
@@ -177,13 +191,15 @@ def export_onnx(
         onnx.save(model, tmp)
         if verify:
             _verify(wrapper, tmp, {k: 2 * v for k, v in pads.items()})
+            if wrapper is not reference:
+                _verify_same_function(wrapper, reference, {k: 2 * v for k, v in pads.items()})
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
     return meta
 
 
-def _verify(wrapper: OnnxPolicy, path: str, pads: Mapping[str, int]) -> None:
+def _verify(wrapper: nn.Module, path: str, pads: Mapping[str, int]) -> None:
     import onnxruntime as ort
 
     obs = example_inputs(16, {k: max(1, v) for k, v in pads.items()}, seed=1)
@@ -195,6 +211,20 @@ def _verify(wrapper: OnnxPolicy, path: str, pads: Mapping[str, int]) -> None:
         err = float(np.max(np.abs(g - w.numpy()))) if g.size else 0.0
         if not err <= _VERIFY_ATOL:
             raise RuntimeError(f"exported {name} differs from torch by {err:.2e} (> {_VERIFY_ATOL})")
+
+
+def _verify_same_function(fused: nn.Module, reference: nn.Module, pads: Mapping[str, int]) -> None:
+    """The fused graph computes the reference's outputs (float32 rounding of a different summation order)."""
+    for p_visible in (0.0, 0.5, 1.0):
+        obs = example_inputs(64, {k: max(1, v) for k, v in pads.items()}, seed=2, p_visible=p_visible)
+        args = [torch.from_numpy(obs[k]) for k in INPUT_NAMES]
+        with torch.no_grad():
+            got, want = fused(*args), reference(*args)
+        for name, g, w in zip(OUTPUT_NAMES, got, want, strict=True):
+            err = float((g - w).abs().max()) if g.numel() else 0.0
+            scale = max(1.0, float(w.abs().max())) if w.numel() else 1.0
+            if not err <= FUSED_RTOL * scale:
+                raise RuntimeError(f"fused {name} differs from the reference graph by {err:.2e}")
 
 
 def update_manifest(
@@ -252,6 +282,7 @@ def export_checkpoint(
     manifest: str | os.PathLike | None = None,
     name: str | None = None,
     pads: Mapping[str, int] | None = None,
+    graph: str = "auto",
 ) -> ExportResult:
     """`meca export`: the checkpoint's actor to `out`, listed in `manifest` as `name` (default: file stem)."""
     from training.checkpoint import actor_from_checkpoint, load_checkpoint
@@ -265,7 +296,9 @@ def export_checkpoint(
         raise ConfigError(
             f"{checkpoint}: no 'pads' part {{robots, targets, obstacles}}; pass --pads R K L (training sizes)"
         )
-    meta = export_onnx(actor, out, pads, train_config if isinstance(train_config, Mapping) else None)
+    meta = export_onnx(
+        actor, out, pads, train_config if isinstance(train_config, Mapping) else None, graph=graph
+    )
     entry = None
     if manifest is not None:
         entry = update_manifest(manifest, name or Path(out).stem, out, meta)
