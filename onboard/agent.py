@@ -455,11 +455,15 @@ class Agent:
                 session = zs.session
                 json_enc = zenoh.Encoding.APPLICATION_JSON
                 # express: send at once rather than batch; commands are the latency-critical output.
+                # BLOCK, not DROP: a dropped command leaves the base on the previous setpoint for a whole
+                # period, which the safety layer did not plan for (a HIL flight lost r2's and r4's commands of
+                # one tick at a router under load, and r2 touched an obstacle on the stale setpoint). Ten
+                # ~100-byte messages a second cannot congest a link that works; on a dead one zenoh drops them.
                 self._cmd_pub = session.declare_publisher(
                     keys.robot_cmd(fleet, rid),
                     encoding=json_enc,
                     priority=zenoh.Priority.REAL_TIME,
-                    congestion_control=zenoh.CongestionControl.DROP,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
                     express=True,
                 )
                 self._status_pub = session.declare_publisher(
