@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard import keys, protocol
+from onboard import keys, protocol, spec
 from onboard.agent import ALIVE_ROLE, LATENCY_WINDOW
 from onboard.clock import RealClock
 from onboard.config import check_compatible, fleet_key, load_fleet, load_mission
@@ -215,7 +215,68 @@ def run_bench(
     result["inference_isolated_us"] = isolated_inference(
         mission.model if model_path is None else model_path, 1.0 / rate_hz
     )
+    result["tick_stages_us"] = tick_stages(
+        fleet, mission, robot_id, mission.model if model_path is None else model_path, manifest_path
+    )
     return result
+
+
+TICK_STAGES = ("decode", "velocities", "read", "observation", "inference", "setpoint", "safety", "encode")
+
+
+def tick_stages(
+    fleet, mission, robot_id: str, model_path: Path, manifest_path: Path | None, calls: int = 300
+) -> dict[str, dict]:
+    """Where one agent tick's compute goes, in this process, back to back: the agent's own steps on frames
+    of every fleet body (random positions and velocities), each timed: decode the frame, estimate velocities,
+    split it into the robot's view, build the observation, run the actor, turn the action into a velocity
+    setpoint, the safety layer, encode the command. `total` is their sum per tick."""
+    import time
+
+    from onboard.agent import FrameReader, VelocityEstimator
+    from onboard.model import PolicyModel
+    from onboard.protocol import RobotCommand
+    from onboard.safety import SafetyLayer, SafetyLimits
+
+    robot = fleet.robot(robot_id)
+    model = PolicyModel(model_path, manifest_path)
+    reader, velocities = FrameReader(robot, fleet, mission), VelocityEstimator()
+    safety = SafetyLayer(SafetyLimits.from_config(mission, robot))
+    rng = np.random.default_rng(0)
+    movers = [(r.id, "robot") for r in fleet.enabled_robots] + [(t.id, "target") for t in mission.targets]
+    payloads = []
+    for seq in range(calls + 50):
+        bodies = [
+            MocapBody(i, kind, tuple(rng.uniform(-1.0, 1.0, 2)), tuple(rng.uniform(-0.5, 0.5, 2)))
+            for i, kind in movers
+        ]
+        bodies += [MocapBody(o.id, "obstacle", tuple(o.position_m), (0.0, 0.0)) for o in mission.obstacles]
+        payloads.append(protocol.encode(MocapFrame(seq, 1_000_000 + seq * 10_000_000, tuple(bodies))))
+    times = np.zeros((len(payloads), len(TICK_STAGES)))
+    clock = time.perf_counter_ns
+    for n, payload in enumerate(payloads):
+        t = [clock()]
+        frame = protocol.decode_mocap_frame(payload)
+        t.append(clock())
+        vel = velocities.update(frame)
+        t.append(clock())
+        view, _ = reader.read(frame, vel)
+        t.append(clock())
+        obs = view.observation(view.pads(model.pads))
+        t.append(clock())
+        action, _ = model.act(obs)
+        t.append(clock())
+        v = spec.velocity_setpoint(view.ego_v, action)
+        t.append(clock())
+        safe = safety.apply(v, view.ego_p, view.neighbors, v_self_mps=view.ego_v, frame_age_s=0.002)
+        t.append(clock())
+        protocol.encode(RobotCommand(n, frame.t_ns, robot.id, action, safe.velocity_mps, "run"))
+        t.append(clock())
+        times[n] = np.diff(t) * 1e-3
+    times = times[50:]  # warm-up
+    out = {name: _percentiles(times[:, i]) for i, name in enumerate(TICK_STAGES)}
+    out["total"] = _percentiles(times.sum(axis=1))
+    return out
 
 
 def isolated_inference(model_path: Path, period_s: float, calls: int = 300) -> dict[str, dict]:
@@ -356,6 +417,10 @@ def format_table(result: dict[str, Any]) -> str:
                 iso["every_period"]["p99"],
             )
         )
+    stages = result.get("tick_stages_us")
+    if stages:
+        rows.append(("one tick's compute, alone", stages["total"]["p50"], stages["total"]["p99"]))
+        rows += [(f"  {name}", stages[name]["p50"], stages[name]["p99"]) for name in TICK_STAGES]
     lines = [f"  {'':26}{'p50 [us]':>10}{'p99 [us]':>10}"]
     for name, p50, p99 in rows:
         lines.append(f"  {name:26}{_fmt(p50):>10}{_fmt(p99):>10}")

@@ -21,7 +21,7 @@ import zenoh
 
 from onboard import keys, protocol, spec
 from onboard.agent import ALIVE_ROLE, FrameReader, LatencyWindow, LatestSlot, VelocityEstimator
-from onboard.bench_onboard import agent_zenoh_config, match_commands, run_bench
+from onboard.bench_onboard import TICK_STAGES, agent_zenoh_config, format_table, match_commands, run_bench
 from onboard.clock import Clock, RealClock, ScaledClock
 from onboard.config import load_fleet, load_mission
 from onboard.model import PolicyModel, file_sha256
@@ -601,6 +601,11 @@ def test_bench_onboard_measures_latency_and_inference_of_a_real_agent(model: Mod
     assert iso["period_ms"] == pytest.approx(10.0)
     for k in ("back_to_back", "every_period"):
         assert 0 < iso[k]["p50"] <= iso[k]["p99"] < 50_000
+    stages = result["tick_stages_us"]  # one tick's compute, stage by stage
+    assert set(stages) == {*TICK_STAGES, "total"}
+    assert all(0 < stages[k]["p50"] <= stages[k]["p99"] for k in stages)
+    assert stages["total"]["p50"] >= max(stages[k]["p50"] for k in TICK_STAGES)
+    assert "one tick's compute" in format_table(result)
 
 
 def test_bench_matches_each_command_to_the_newest_frame_published_before_it():
