@@ -8,9 +8,10 @@ mission i, then every policy period (0.1 s of plant time):
   FrameReader -> observation -> the ONNX actor (all robots in one batch) -> `spec.velocity_setpoint` from the
   measured velocity -> the robot's SafetyLayer (mission.yaml; the shield can be switched) -> plant command
 
-and the plant advances 0.1 s. The mission's success test runs every `check_period_s` (0.01 s, a mocap frame
-at 100 Hz, as the ground station checks the live stream), with the dynamic assignment of sim.task; an episode
-ends on success or at the mission's time limit. What this leaves out of HIL, on purpose: transport and
+and the plant advances 0.1 s. The mission's success test runs every `check_period_s` (0.01 s, every frame of
+a 100 Hz mocap; the ground station judges the newest frame at the policy rate, which over 300 episodes scored
+0.6 points lower), with the dynamic assignment of sim.task; an episode ends on success or at the mission's time
+limit. What this leaves out of HIL, on purpose: transport and
 scheduling delays, the bridge's velocity estimate and the agents' unsynchronized ticks, so a gap that
 remains between this and `meca hil` comes from those.
 """
