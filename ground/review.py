@@ -2440,7 +2440,10 @@ def review(source: str | os.PathLike[str] | Flight) -> Review:
                 },
                 **lat,
                 "statuses": 0 if st is None else int(st.t_ns.size),
-                "states": [] if st is None else sorted(set(st.state.tolist())),
+                # the states it reported, in the state machine's order (IDLE, ARMED, RUNNING, ...)
+                "states": []
+                if st is None
+                else [s for s in protocol.ROBOT_STATES if s in set(st.state.tolist())],
                 "hold_s": sum(e["duration_s"] for e in episodes if e["robot"] == r and e["state"] == "HOLD"),
                 "estop_s": sum(
                     e["duration_s"] for e in episodes if e["robot"] == r and e["state"] == "ESTOP"

@@ -59,6 +59,9 @@ def test_review_verdict_equals_the_live_verdict_of_every_hil_mission(hil_flights
         assert v.live_checks["states"] >= (2 if i == ESTOP_MISSION else 10), v.live_checks
         assert v.live_checks["reproduced"] == v.live_checks["states"], v.live_checks
         assert len(r.robots) == 6 and r.model_sha256 and r.model_sha256_reported == [r.model_sha256]
+        for rb in r.robots:  # the states each robot reported, in the state machine's order
+            assert "RUNNING" in rb["states"], rb["states"]
+            assert rb["states"] == sorted(rb["states"], key=protocol.ROBOT_STATES.index), rb["states"]
         assert r.complete and r.warnings == [], r.warnings
         m = r.mocap
         assert 50.0 < m["rate_hz"] < 101.0 and m["rate_hz"] == pytest.approx((m["frames"] - 1) / m["span_s"])
