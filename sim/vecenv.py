@@ -209,6 +209,11 @@ class VecEnv:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        if "_lagged" not in state:  # pickled before robot_lag_s existed: the MPE dynamics it had
+            self.robot_lag_s = np.zeros(self.n_envs)
+            self._lag_decay = np.zeros(self.n_envs)
+            self._lag_shortfall = np.zeros(self.n_envs)
+            self._lagged = False
         self._world = self._views()
 
     # --- views ---------------------------------------------------------------------------------------------

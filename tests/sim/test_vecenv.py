@@ -243,3 +243,18 @@ def test_robot_lag_zero_is_mpe_and_a_lag_follows_the_plants_first_order_motor():
     np.testing.assert_allclose(moved, 0.5 * 0.1 - 0.5 * tau * (1 - decay), atol=1e-9)
     with pytest.raises(ValueError, match="robot_lag_s"):
         VecEnv(2, 6, 2, 2, robot_lag_s=-0.01)
+
+
+def test_an_env_pickled_before_robot_lag_existed_resumes_with_the_mpe_dynamics():
+    env = VecEnv(2, 6, 2, 2, target_speed=0.4, seed=3)
+    env.reset()
+    state = pickle.loads(pickle.dumps(env.__getstate__()))  # own copies of the buffers
+    for key in ("robot_lag_s", "_lag_decay", "_lag_shortfall", "_lagged"):
+        del state[key]  # what an older checkpoint holds
+    old = VecEnv.__new__(VecEnv)
+    old.__setstate__(state)
+    a = np.random.default_rng(0).integers(0, 5, size=(2, 6))
+    obs_old, r_old, _, _ = old.step(a)
+    obs_new, r_new, _, _ = env.step(a)
+    np.testing.assert_array_equal(r_old, r_new)
+    np.testing.assert_array_equal(old.world.robot_pos, env.world.robot_pos)
