@@ -50,3 +50,29 @@ models:
       false}'
     train_config_sha256: d699157674974bf47d03ed79ba65863ae528fef7de156d483180948a1dfee1b4
     software_version: meca-hil 0.1.0
+- name: meca_rg_imit
+  file: meca_rg_imit.onnx
+  sha256: 965a6f6e5f420a1ee147acbe4ba9c3bbe4aeeb35d513df70b7bd620a633c3334
+  created: '2026-12-15T01:41:54+00:00'
+  arch: rg
+  metadata:
+    obs_layout_version: '1'
+    obs_keys: ego,robots,robots_mask,targets,targets_mask,obstacles,obstacles_mask
+    dt_s: '0.1'
+    robot_max_speed_mps: '1.0'
+    accel_mps2: '5.0'
+    damping: '0.25'
+    visual_radius_m: '1.6'
+    n_actions: '5'
+    pad_robots: '5'
+    pad_targets: '2'
+    pad_obstacles: '2'
+    arch: rg
+    hidden: '128'
+    use_entity_velocity: 'false'
+    movement_model: mu_delta
+    actor_config: '{"arch": "rg", "hidden": 128, "leaky_relu_slope": 0.2, "movement_target_frame": false, "use_entity_velocity":
+      false}'
+    train_config_sha256: ebbc2b04d5706726c67be92a42b18b743e502ffafbf166ca4bfd726ef3b38918
+    software_version: meca-hil 0.1.0
+    graph: fused
