@@ -158,6 +158,15 @@ def _occlusion(text: str) -> tuple[str, float, float]:
     return (body, start_s, duration_s)
 
 
+def _fleet_and_mission(p) -> None:
+    p.add_argument(
+        "--fleet", default="deploy/fleet.yaml", metavar="PATH", help="fleet file (default: %(default)s)"
+    )
+    p.add_argument(
+        "--mission", default="deploy/mission.yaml", metavar="PATH", help="mission file (default: %(default)s)"
+    )
+
+
 def _register_lockstep(sim_sub, fmt) -> None:
     p = sim_sub.add_parser(
         "lockstep",
@@ -173,12 +182,7 @@ def _register_lockstep(sim_sub, fmt) -> None:
         epilog="examples:\n  meca sim lockstep --episodes 300 --seed 2\n"
         "  meca sim lockstep --motor-tau-s 0.001 --shield off --json",
     )
-    p.add_argument(
-        "--fleet", default="deploy/fleet.yaml", metavar="PATH", help="fleet file (default: %(default)s)"
-    )
-    p.add_argument(
-        "--mission", default="deploy/mission.yaml", metavar="PATH", help="mission file (default: %(default)s)"
-    )
+    _fleet_and_mission(p)
     p.add_argument("--model", metavar="PATH", help="ONNX actor (default: the mission's model)")
     p.add_argument("--episodes", type=_positive, default=100, help="episodes (default: %(default)s)")
     p.add_argument("--seed", type=int, default=2, help="start positions of `meca hil --seed` (default: 2)")
@@ -236,12 +240,7 @@ def _register_plant(sim_sub, fmt) -> None:
         epilog="examples:\n  meca sim plant --fleet deploy/fleet.yaml --mission deploy/mission.yaml --seed 3\n"
         "  meca sim plant --noise-mm 1 --latency-ms 20 --dropout 2 --occlude r2@4+0.5 --time-scale 2",
     )
-    p.add_argument(
-        "--fleet", default="deploy/fleet.yaml", metavar="PATH", help="fleet file (default: %(default)s)"
-    )
-    p.add_argument(
-        "--mission", default="deploy/mission.yaml", metavar="PATH", help="mission file (default: %(default)s)"
-    )
+    _fleet_and_mission(p)
     p.add_argument("--seed", type=int, default=0, help="start positions and mocap noise (default: 0)")
     p.add_argument(
         "--time-scale",
