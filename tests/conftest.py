@@ -89,14 +89,19 @@ def zenoh_pair(zenoh_factory: Callable[..., zenoh.Session]) -> ZenohPair:
     return ZenohPair(listener, connector, port)
 
 
-def run_hil(out_dir: Path, *args: str) -> dict:
-    """`meca hil --out OUT_DIR --json ARGS...` in a subprocess; its JSON summary (asserts exit code 0)."""
+def run_meca_json(*args: str, timeout: float = 120) -> dict:
+    """`meca ARGS...` (ARGS include --json) in a subprocess; its one JSON object (asserts exit code 0)."""
     out = subprocess.run(
-        [sys.executable, "-m", "onboard", "hil", "--out", str(out_dir), "--json", *args],
+        [sys.executable, "-m", "onboard", *args],
         cwd=REPO_ROOT,
         capture_output=True,
         text=True,
-        timeout=240,
+        timeout=timeout,
     )
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout)
+
+
+def run_hil(out_dir: Path, *args: str) -> dict:
+    """`meca hil --out OUT_DIR --json ARGS...` in a subprocess; its JSON summary (asserts exit code 0)."""
+    return run_meca_json("hil", "--out", str(out_dir), "--json", *args, timeout=240)

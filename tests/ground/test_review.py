@@ -19,7 +19,7 @@ from ground.recorder import FlightRecorder, recover
 from ground.review import ReviewError, format_report, read_flight, review, synthesize_flight
 from onboard import keys, protocol
 from onboard.config import load_mission
-from tests.conftest import REPO_ROOT, wait_until
+from tests.conftest import REPO_ROOT, run_meca_json, wait_until
 from tests.ground.conftest import ESTOP_MISSION
 
 FLEET = "rtest"
@@ -340,15 +340,7 @@ def test_the_benchmark_flight_is_reviewed_like_its_live_judge_saw_it(tmp_path):
 
 
 def test_meca_bench_review_reports_the_timings(tmp_path):
-    out = subprocess.run(
-        [sys.executable, "-m", "onboard", "bench", "review", "--minutes", "0.1", "--robots", "6", "--json"],
-        cwd=REPO_ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert out.returncode == 0, out.stderr
-    data = json.loads(out.stdout)
+    data = run_meca_json("bench", "review", "--minutes", "0.1", "--robots", "6", "--json")
     assert data["cli_rc"] == 0 and data["agree"] is True
     for key in ("read_s", "analyse_s", "report_s", "cli_s", "loadavg", "messages"):
         assert key in data

@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
 from onboard.config import load_fleet, load_mission
 from sim.lockstep import lockstep_eval
-from tests.conftest import REPO_ROOT
+from tests.conftest import REPO_ROOT, run_meca_json
 
 FLEET = REPO_ROOT / "deploy" / "fleet.yaml"
 MISSION = REPO_ROOT / "deploy" / "mission.yaml"
@@ -29,14 +25,6 @@ def test_lockstep_flies_hils_start_positions_with_the_shipped_model_and_the_shie
 
 
 def test_lockstep_cli_prints_one_json_object():
-    out = subprocess.run(
-        [sys.executable, "-m", "onboard", "sim", "lockstep", "--episodes", "2", "--shield", "off", "--json"],
-        cwd=REPO_ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert out.returncode == 0, out.stderr
-    d = json.loads(out.stdout)
+    d = run_meca_json("sim", "lockstep", "--episodes", "2", "--shield", "off", "--json")
     assert d["episodes"] == 2 and d["shield"] == "off" and 0.0 <= d["success_rate"] <= 1.0
     assert set(d) >= {"mel_s", "contacts", "failed_seeds", "model", "motor_tau_s"}
