@@ -37,6 +37,10 @@ class NodrlConfig:
     target_feedforward: bool = True  # add the target's velocity to the preferred velocity
     time_horizon_s: float = 0.2  # ORCA horizon for robots and targets
     time_horizon_obst_s: float = 0.2  # ORCA horizon for obstacles
+    # ORCA horizon against the targets (None: time_horizon_s). A shorter one lets robots close in on a fleeing
+    # target (robot-target contact is allowed: the paper's reward only penalises it), keeping the robot-robot
+    # horizon that keeps robots apart.
+    time_horizon_target_s: float | None = None
     safety_margin_m: float = 0.03  # added to the robot radius in ORCA and in the blocked-slot test
     neighbor_dist_m: float = 1.0  # ORCA ignores robots and targets farther than this
     n_phase_candidates: int = 8  # uniform ring phases tried besides the previous and member-aligned ones
@@ -258,6 +262,7 @@ class NodrlPolicy:
             moving_radius=TARGET_RADIUS_M,
             time_horizon_s=self.config.time_horizon_s,
             time_horizon_obst_s=self.config.time_horizon_obst_s,
+            time_horizon_mover_s=self.config.time_horizon_target_s,
             neighbor_dist_m=self.config.neighbor_dist_m,
         )
         # ORCA columns are agent-major (m = i B + b).

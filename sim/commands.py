@@ -62,6 +62,13 @@ def register(sub, fmt) -> None:
         help="robots follow the MPE velocity through a first-order lag of this time constant [s], like the\n"
         "sim plant's bases (0: the paper's MPE dynamics)",
     )
+    p.add_argument(
+        "--expert-robot-horizon-s",
+        type=_nonneg_float,
+        default=0.0,
+        help="--policy expert only: its ORCA horizon between robots [s] (0: the default 0.2; a DAgger\n"
+        "stage's expert_robot_horizon_s)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(func=_eval)
 
@@ -384,6 +391,7 @@ def _eval(args) -> int:
                     args.seeds,
                     on_progress=tick,
                     robot_lag_s=args.robot_lag_s,
+                    expert_robot_horizon_s=args.expert_robot_horizon_s,
                     sample=args.sample,
                 )
             )

@@ -31,11 +31,18 @@ class EvalResult:
 
 
 def make_policy(
-    spec: str, n_robots: int, n_targets: int, seed: int = 0, sample: bool = False
+    spec: str,
+    n_robots: int,
+    n_targets: int,
+    seed: int = 0,
+    sample: bool = False,
+    expert_robot_horizon_s: float = 0.0,
 ) -> tuple[Policy, Callable | None]:
     """Build a policy from `nodrl`, `expert`, `random` or a path to an ONNX actor. Returns (policy, reset_fn).
 
     sample: ONNX actors sample their actions from the policy (seeded by `seed`) instead of taking the argmax.
+    expert_robot_horizon_s: the expert's ORCA horizon between robots (0: default), as a DAgger stage's
+    `expert_robot_horizon_s` sets it (training.mappo).
     """
     if spec == "nodrl":
         from sim.baseline import NodrlPolicy
@@ -45,11 +52,16 @@ def make_policy(
         pol = NodrlPolicy(n_robots, n_targets, target_feedforward=False)
         return (lambda obs, world: pol(world)), pol.reset
     if spec == "expert":
-        from sim.baseline import NodrlPolicy
-
         # the trainer's DAgger expert (training.config.DaggerConfig defaults): slots at 0.15 m, target
         # velocity feed-forward, error-diffusion rounding of the ORCA velocity to the 5 actions
-        pol = NodrlPolicy(n_robots, n_targets, slot_radius=0.15, dither=True, safety_margin_m=0.04)
+        from sim.baseline import NodrlConfig, NodrlPolicy
+
+        horizon = (
+            dict(time_horizon_s=expert_robot_horizon_s, time_horizon_target_s=NodrlConfig().time_horizon_s)
+            if expert_robot_horizon_s > 0
+            else {}
+        )
+        pol = NodrlPolicy(n_robots, n_targets, slot_radius=0.15, dither=True, safety_margin_m=0.04, **horizon)
         return (lambda obs, world: pol(world)), pol.reset
     if spec == "random":
         rng = np.random.default_rng(seed)
@@ -81,6 +93,7 @@ def evaluate(
     on_progress: Callable[[int], None] | None = None,
     sample: bool = False,
     robot_lag_s: float = 0.0,
+    expert_robot_horizon_s: float = 0.0,
 ) -> EvalResult:
     """Run `episodes` episodes for each of `seeds` seeds; every env slot contributes exactly one episode.
 
@@ -90,7 +103,7 @@ def evaluate(
 
     succ, succ_s, coll, rets, lens = [], [], [], [], []
     for seed in range(seeds):
-        policy, reset = make_policy(policy_spec, n_robots, n_targets, seed, sample)
+        policy, reset = make_policy(policy_spec, n_robots, n_targets, seed, sample, expert_robot_horizon_s)
         env = VecEnv(
             n_envs=episodes,
             n_robots=n_robots,

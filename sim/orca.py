@@ -134,6 +134,7 @@ def orca_lines(
     moving_radius: np.ndarray | float = 0.0,
     time_horizon_s: float = 1.0,
     time_horizon_obst_s: float = 1.0,
+    time_horizon_mover_s: float | None = None,
     dt_s: float = DT_S,
     neighbor_dist_m: float = np.inf,
 ) -> OrcaLines:
@@ -193,7 +194,8 @@ def orca_lines(
         mr = _param(moving_radius, b, ox.shape[1])[None]
         rx, ry = ox - x, oy - y
         dist = np.sqrt(rx * rx + ry * ry)
-        ux, uy, dx, dy = _vo_lines(rx, ry, vx - ovx, vy - ovy, r + mr, inv_tau, inv_dt)
+        inv_tau_mover = inv_tau if time_horizon_mover_s is None else 1.0 / time_horizon_mover_s
+        ux, uy, dx, dy = _vo_lines(rx, ry, vx - ovx, vy - ovy, r + mr, inv_tau_mover, inv_dt)
         groups[1].append((vx + ux, vy + uy, dx, dy, dist < neighbor_dist_m, dist))
 
     columns: list[list[np.ndarray]] = [[] for _ in range(5)]

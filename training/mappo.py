@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from onboard import spec
-from sim.baseline import NodrlPolicy
+from sim.baseline import NodrlConfig, NodrlPolicy
 from sim.vecenv import VecEnv
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.config import TrainConfig, config_from_dict
@@ -254,12 +254,18 @@ class Trainer:
     def _dagger_iteration(self, stage: int) -> dict:
         c, d = self.cfg, self.cfg.dagger
         if self.expert is None:
+            horizon = c.stages[stage].expert_robot_horizon_s
             self.expert = NodrlPolicy(
                 c.n_robots,
                 c.n_targets,
                 slot_radius=d.expert_slot_radius,
                 dither=d.expert_dither,
                 safety_margin_m=d.expert_safety_margin,
+                **(
+                    dict(time_horizon_s=horizon, time_horizon_target_s=NodrlConfig().time_horizon_s)
+                    if horizon > 0
+                    else {}
+                ),
             )
         expert = self.expert
         obs = self.env_obs

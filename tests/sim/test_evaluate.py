@@ -55,6 +55,13 @@ def test_baseline_beats_random_on_static_targets():
     assert nodrl.mer > rand.mer
 
 
+def test_expert_with_a_shorter_robot_horizon_encircles_more_fleeing_targets():
+    # The DAgger stage switch expert_robot_horizon_s (measured over 1000 episodes: 78.8% against 46.5%).
+    default = evaluate("expert", 6, 2, 2, 0.8, episodes=200, seeds=1)
+    short = evaluate("expert", 6, 2, 2, 0.8, episodes=200, seeds=1, expert_robot_horizon_s=0.1)
+    assert short.success_rate > default.success_rate + 0.15
+
+
 def test_eval_rejects_an_unknown_policy_with_one_line():
     out = _meca("eval", "--policy", "nonsense", "--speeds", "0", "--episodes", "2", "--seeds", "1")
     assert out.returncode == 2

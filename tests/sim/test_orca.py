@@ -113,6 +113,27 @@ def test_non_reactive_mover_is_avoided_with_full_responsibility():
     assert mover[0, 0] > 1.0  # the mover has passed
 
 
+def test_mover_horizon_changes_only_the_lines_against_movers():
+    # Two agents and one mover ahead of agent 0: a shorter horizon against movers lets agent 0 keep more of
+    # its speed toward the mover; the robot-robot lines are those of the shared horizon either way.
+    p = np.array([[[0.0, 0.0], [0.0, 0.5]]])
+    v = np.array([[[0.8, 0.0], [0.0, 0.0]]])
+    mover = dict(moving_pos=np.array([[[0.3, 0.0]]]), moving_vel=np.zeros((1, 1, 2)), moving_radius=RADIUS)
+    kw = dict(time_horizon_s=1.0, time_horizon_obst_s=1.0, dt_s=DT)
+    same = orca_lines(p, v, RADIUS, V_MAX, **mover, **kw, time_horizon_mover_s=1.0)
+    default = orca_lines(p, v, RADIUS, V_MAX, **mover, **kw)
+    short = orca_lines(p, v, RADIUS, V_MAX, **mover, **kw, time_horizon_mover_s=0.1)
+    for f in ("px", "py", "dx", "dy"):
+        np.testing.assert_array_equal(getattr(same, f), getattr(default, f))
+    no_mover = orca_lines(p, v, RADIUS, V_MAX, **kw)
+    no_mover_short = orca_lines(p, v, RADIUS, V_MAX, **kw, time_horizon_mover_s=0.1)
+    np.testing.assert_array_equal(no_mover.px, no_mover_short.px)
+    pref = np.array([[1.0, 0.0], [0.0, 0.0]])
+    v_long = solve_velocities(default, pref, V_MAX)
+    v_short = solve_velocities(short, pref, V_MAX)
+    assert v_short[0, 0] > v_long[0, 0] + 0.1
+
+
 def test_batched_call_equals_one_call_per_scene():
     rng = np.random.default_rng(5)
     b, a = 6, 5

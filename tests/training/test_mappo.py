@@ -85,3 +85,17 @@ def test_a_stage_with_robot_lag_randomizes_the_base_lag_per_env_slot(tmp_path):
     lags = tr._make_env(1).robot_lag_s
     assert lags.shape == (16,) and lags.min() >= 0.0 and lags.max() <= 0.08 and len(set(lags)) == 16
     assert (tr.stage_lags(1, 16, 5) == tr.stage_lags(1, 16, 5)).all()  # seeded
+
+
+def test_a_stage_can_give_the_dagger_expert_a_shorter_robot_horizon(tmp_path):
+    stages = (
+        StageConfig(target_speed=0.0, dagger_iters=1, updates=0),
+        StageConfig(target_speed=0.8, dagger_iters=1, updates=0, expert_robot_horizon_s=0.1),
+    )
+    tr = Trainer(_tiny(stages=stages, eval_episodes=0), tmp_path)
+    for stage, robot_h in ((0, 0.2), (1, 0.1)):
+        tr.env, tr.expert = tr._make_env(stage), None  # what run() does when a stage starts
+        tr.env_obs = tr.env.reset()
+        tr._dagger_iteration(stage)
+        assert tr.expert.config.time_horizon_s == robot_h
+        assert tr.expert.config.time_horizon_target_s in (None, 0.2)  # targets keep the default horizon
