@@ -121,19 +121,24 @@ def _percentiles(values: np.ndarray) -> dict[str, float | None]:
 
 def match_commands(
     frame_t_ns: np.ndarray, commands: list[tuple[int, protocol.RobotCommand]], first_measured: int
-) -> tuple[np.ndarray, int]:
-    """Latencies [us] of the measured frames (index >= first_measured) that got a command, and how many
-    measured frames got none. frame_t_ns: publication times, increasing; commands: (receive ns, command)."""
-    answered: dict[int, float] = {}
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """Latencies [us] of the measured frames (index >= first_measured) that got a command, how many
+    measured frames got none, and of each latency the part up to the command's own stamp t_ns [us] (frame
+    published -> the agent stamps its command after inference; the rest is the command's way back).
+    frame_t_ns: publication times, increasing; commands: (receive ns, command). Both processes read the
+    same system clock (time.time_ns)."""
+    answered: dict[int, tuple[float, float]] = {}
     for recv_ns, cmd in commands:
         if cmd.mode != "run":
             continue
         idx = int(np.searchsorted(frame_t_ns, cmd.t_ns, side="right")) - 1
         if idx < first_measured or idx in answered:
             continue
-        answered[idx] = (recv_ns - int(frame_t_ns[idx])) * 1e-3
-    latencies = np.array([answered[i] for i in sorted(answered)], dtype=np.float64)
-    return latencies, (len(frame_t_ns) - first_measured) - len(answered)
+        answered[idx] = ((recv_ns - int(frame_t_ns[idx])) * 1e-3, (cmd.t_ns - int(frame_t_ns[idx])) * 1e-3)
+    order = sorted(answered)
+    latencies = np.array([answered[i][0] for i in order], dtype=np.float64)
+    stamped = np.array([answered[i][1] for i in order], dtype=np.float64)
+    return latencies, (len(frame_t_ns) - first_measured) - len(answered), stamped
 
 
 def run_bench(
@@ -376,7 +381,7 @@ def _measure(
             break
         clock.sleep(0.02)
     decoded = [(r, protocol.decode_robot_command(p)) for r, p in commands.snapshot()]
-    latencies, unanswered = match_commands(frame_t, decoded, n_warmup)
+    latencies, unanswered, stamped = match_commands(frame_t, decoded, n_warmup)
     inference = {"p50": None, "p99": None}
     if final_status is not None and final_status.latency_p99_us is not None:
         inference = {
@@ -387,6 +392,12 @@ def _measure(
         "latency_us": {
             **_percentiles(latencies),
             "max": round(float(latencies.max()), 1) if len(latencies) else None,
+        },
+        # The latency in two legs: frame published -> the agent's command stamp (transport in, wake-up,
+        # decode, observation, inference), and that stamp -> received here (safety, encode, transport out).
+        "latency_split_us": {
+            "to_command_stamp": _percentiles(stamped),
+            "stamp_to_received": _percentiles(latencies - stamped),
         },
         "inference_us": inference,
         "frames": int(len(latencies)),
@@ -405,6 +416,12 @@ def format_table(result: dict[str, Any]) -> str:
     lat, inf = result["latency_us"], result["inference_us"]
     rows = [
         ("frame -> command latency", lat["p50"], lat["p99"]),
+    ]
+    split = result.get("latency_split_us")
+    if split:
+        rows.append(("  -> agent's command stamp", *split["to_command_stamp"].values()))
+        rows.append(("  stamp -> received", *split["stamp_to_received"].values()))
+    rows += [
         ("inference (onnxruntime)", inf["p50"], inf["p99"]),
     ]
     iso = result.get("inference_isolated_us")

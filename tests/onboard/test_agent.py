@@ -596,6 +596,9 @@ def test_bench_onboard_measures_latency_and_inference_of_a_real_agent(model: Mod
     assert result["frames"] + result["unanswered"] == 100 and result["frames"] >= 50
     assert 0 < lat["p50"] <= lat["p99"] < 50_000  # microseconds; the 2 ms goal is checked by hand (load)
     assert 0 < inf["p50"] <= inf["p99"] < 50_000
+    split = result["latency_split_us"]  # the two legs, each part of the whole
+    assert 0 < split["to_command_stamp"]["p50"] < lat["p99"]
+    assert 0 < split["stamp_to_received"]["p50"] < lat["p99"]
     assert result["agent_state"] == "RUNNING"
     iso = result["inference_isolated_us"]  # the same call alone in the bench's process
     assert iso["period_ms"] == pytest.approx(10.0)
@@ -615,9 +618,10 @@ def test_bench_matches_each_command_to_the_newest_frame_published_before_it():
         return RobotCommand(0, t_ns, "r1", 0, (0.0, 0.0), mode)
 
     commands = [(1_600, cmd(1_500)), (2_900, cmd(2_100)), (3_000, cmd(2_500)), (4_100, cmd(4_050, "hold"))]
-    latencies, unanswered = match_commands(frames, commands, first_measured=1)
+    latencies, unanswered, stamped = match_commands(frames, commands, first_measured=1)
     # frame 0 is warm-up; frame 1 answered at 2_900 (the second command for it is ignored); 2, 3 unanswered
     assert latencies.tolist() == [0.9] and unanswered == 2
+    assert stamped.tolist() == [0.1]  # frame 1 published at 2_000, its command stamped at 2_100
 
 
 # --- Zenoh-free parts ---------------------------------------------------------------------------------------
