@@ -48,6 +48,7 @@ Presence: liveliness token meca/<fleet>/alive/robot/<id>. SIGINT/SIGTERM: one la
 from __future__ import annotations
 
 import collections
+import os
 import signal
 import sys
 import threading
@@ -98,6 +99,7 @@ class AgentOptions:
     time_scale: float | None = None  # MECA_TIME_SCALE, else 1 (real time)
     epoch_ns: int | None = None  # MECA_EPOCH_NS, else now (only for a scaled clock)
     tick_on_frame: bool = False  # run a tick per new frame (bench, lockstep sims) instead of at 10 Hz
+    cpus: tuple[int, ...] | None = None  # pin the agent and the threads it starts to these CPUs (None: any)
     status_period_s: float = STATUS_PERIOD_S
     latency_window: int = LATENCY_WINDOW
 
@@ -324,6 +326,8 @@ class Agent:
 
     def __init__(self, options: AgentOptions) -> None:
         self.options = options
+        if options.cpus is not None:
+            pin_cpus(options.cpus)  # before onnxruntime and zenoh start threads: they inherit the mask
         self.clock: Clock = clock_from_env(options.time_scale, options.epoch_ns)
         self.fleet = load_fleet(options.fleet_path)
         self.mission = load_mission(options.mission_path)
@@ -693,6 +697,20 @@ class Agent:
         assert self._status_pub is not None
         self._status_pub.put(protocol.encode(self.status(now)))
         self._status_seq += 1
+
+
+def pin_cpus(cpus: tuple[int, ...]) -> None:
+    """Restrict this process's calling thread (and the threads it starts afterwards) to `cpus`; ConfigError
+    when one is not available to it. On a robot's computer this keeps the agent on cores that the rest of
+    the system leaves alone (its caches stay warm between ticks)."""
+    available = os.sched_getaffinity(0)
+    missing = sorted(set(cpus) - available)
+    if not cpus or missing:
+        raise ConfigError(
+            f"--cpus {','.join(map(str, cpus))}: CPU {missing[0] if missing else '?'} is not available to "
+            f"this process (available: {','.join(map(str, sorted(available)))})"
+        )
+    os.sched_setaffinity(0, set(cpus))
 
 
 def run_agent(options: AgentOptions) -> int:

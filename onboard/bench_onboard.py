@@ -150,9 +150,43 @@ def run_bench(
     rate_hz: float = 100.0,
     duration_s: float = 5.0,
     warmup_s: float = 1.0,
+    agent_cpus: tuple[int, ...] | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark; returns {"latency_us": {"p50", "p99"}, "inference_us": {"p50", "p99"}, "frames": n,
-    ...} (n: measured frames that got their command). Raises MecaError when the agent does not come up."""
+    ...} (n: measured frames that got their command). Raises MecaError when the agent does not come up.
+
+    agent_cpus: the agent runs with `--cpus` these, and this process moves to the other CPUs (if any) for
+    the run; the in-process measurements that follow (isolated inference, tick stages) use the agent's."""
+    own_cpus = os.sched_getaffinity(0)
+    try:
+        return _run_bench(
+            fleet_path,
+            mission_path,
+            model_path,
+            manifest_path,
+            robot_id,
+            rate_hz,
+            duration_s,
+            warmup_s,
+            agent_cpus,
+            own_cpus,
+        )
+    finally:
+        os.sched_setaffinity(0, own_cpus)  # this process's own mask back (also after an error)
+
+
+def _run_bench(
+    fleet_path: Path,
+    mission_path: Path,
+    model_path: Path | None,
+    manifest_path: Path | None,
+    robot_id: str,
+    rate_hz: float,
+    duration_s: float,
+    warmup_s: float,
+    agent_cpus: tuple[int, ...] | None,
+    own_cpus: set[int],
+) -> dict[str, Any]:
     clock = RealClock()
     fleet, mission = load_fleet(fleet_path), load_mission(mission_path)
     check_compatible(fleet, mission)
@@ -171,6 +205,11 @@ def run_bench(
             cmd += ["--model", str(model_path)]
         if manifest_path is not None:
             cmd += ["--manifest", str(manifest_path)]
+        others = own_cpus
+        if agent_cpus is not None:
+            cmd += ["--cpus", ",".join(map(str, agent_cpus))]
+            others = own_cpus - set(agent_cpus) or own_cpus
+            os.sched_setaffinity(0, others)  # zenoh's threads, started next, inherit it
         env = dict(os.environ)
         package_root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
@@ -185,7 +224,9 @@ def run_bench(
             session.liveliness().declare_subscriber(
                 keys.alive(fleet.fleet, ALIVE_ROLE, robot_id), lambda _s: alive.set(), history=True
             )
+            os.sched_setaffinity(0, own_cpus)  # the child starts with this thread's mask: all, then --cpus
             agent = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            os.sched_setaffinity(0, others)
             try:
                 waited = 0.0
                 while not alive.wait(0.1):
@@ -217,6 +258,9 @@ def run_bench(
                     except subprocess.TimeoutExpired:
                         agent.kill()
                         agent.wait()
+    if agent_cpus is not None:
+        os.sched_setaffinity(0, set(agent_cpus) & own_cpus or own_cpus)
+    result["agent_cpus"] = None if agent_cpus is None else list(agent_cpus)
     result["inference_isolated_us"] = isolated_inference(
         mission.model if model_path is None else model_path, 1.0 / rate_hz
     )

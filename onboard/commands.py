@@ -109,6 +109,21 @@ def _router(args: argparse.Namespace) -> int:
     return run_router(args.zenoh, args.port, args.loopback)
 
 
+def cpu_list(text: str) -> tuple[int, ...]:
+    """'3', '2,3', '0-2,5' -> sorted CPU numbers."""
+    cpus: set[int] = set()
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            first, last = int(lo), int(hi or lo)
+            if first < 0 or last < first:
+                raise ValueError
+            cpus.update(range(first, last + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected CPU numbers like 3, 2,3 or 2-3, got {text!r}") from None
+    return tuple(sorted(cpus))
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -174,6 +189,13 @@ def _register_onboard(sub: argparse._SubParsersAction, formatter_class: type[arg
         help="bench/lockstep-sim option: run a policy tick as soon as a new mocap frame arrives, "
         "instead of on the 10 Hz clock",
     )
+    agent.add_argument(
+        "--cpus",
+        type=cpu_list,
+        metavar="LIST",
+        help="pin the agent (and its zenoh and onnxruntime threads) to these CPUs, e.g. 3 or 2,3 or 2-3\n"
+        "(default: any); keeps its caches warm between ticks on a computer that runs other work",
+    )
     agent.set_defaults(func=_onboard)
 
 
@@ -194,6 +216,7 @@ def _onboard(args: argparse.Namespace) -> int:
             time_scale=args.time_scale,
             epoch_ns=args.epoch_ns,
             tick_on_frame=args.tick_on_frame,
+            cpus=args.cpus,
         )
     )
 
@@ -226,6 +249,13 @@ def register_bench(
         "--duration-s", type=_positive_float, default=5.0, help="measured time [s] (default: 5)"
     )
     bench.add_argument("--warmup-s", type=float, default=1.0, help="frames before measuring [s] (default: 1)")
+    bench.add_argument(
+        "--agent-cpus",
+        type=cpu_list,
+        metavar="LIST",
+        help="run the agent with `--cpus LIST` and keep this process (the mocap publisher) off those CPUs\n"
+        "where others are left (default: no pinning)",
+    )
     bench.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     bench.set_defaults(func=_bench_onboard)
 
@@ -245,6 +275,7 @@ def _bench_onboard(args: argparse.Namespace) -> int:
         rate_hz=args.rate_hz,
         duration_s=args.duration_s,
         warmup_s=max(0.0, args.warmup_s),
+        agent_cpus=args.agent_cpus,
     )
     print(json.dumps(result) if args.json else format_table(result))
     return 0

@@ -4,6 +4,7 @@ model checks, and `meca bench onboard`. Also its zenoh-free parts (frame reading
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import secrets
@@ -23,6 +24,7 @@ from onboard import keys, protocol, spec
 from onboard.agent import ALIVE_ROLE, FrameReader, LatencyWindow, LatestSlot, VelocityEstimator
 from onboard.bench_onboard import TICK_STAGES, agent_zenoh_config, format_table, match_commands, run_bench
 from onboard.clock import Clock, RealClock, ScaledClock
+from onboard.commands import cpu_list
 from onboard.config import load_fleet, load_mission
 from onboard.model import PolicyModel, file_sha256
 from onboard.observation import build_observation
@@ -577,6 +579,20 @@ def test_model_with_incompatible_metadata_refuses_to_start(model: Model, tmp_pat
     assert_refused(run_meca_blocked(*agent_args(path, manifest)), "observation layout version")
 
 
+def test_pinning_to_a_cpu_the_process_cannot_use_refuses_to_start(model: Model):
+    assert_refused(
+        run_meca_blocked(*agent_args(model.path, model.manifest), "--cpus", "4095"),
+        "--cpus 4095: CPU 4095 is not available",
+    )
+
+
+def test_cpu_lists_parse_like_taskset():
+    assert cpu_list("3") == (3,) and cpu_list("2,3") == (2, 3) and cpu_list("0-2,5") == (0, 1, 2, 5)
+    for bad in ("", "a", "3-1", "-1"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            cpu_list(bad)
+
+
 def test_unknown_or_disabled_robot_refuses_to_start(model: Model):
     assert_refused(run_meca_blocked(*agent_args(model.path, model.manifest, robot="r99")), "no robot 'r99'")
 
@@ -586,7 +602,12 @@ def test_unknown_or_disabled_robot_refuses_to_start(model: Model):
 
 def test_bench_onboard_measures_latency_and_inference_of_a_real_agent(model: Model, monkeypatch):
     monkeypatch.setenv("MECA_FLEET_KEY", KEY_HEX)
-    result = run_bench(FLEET_FILE, MISSION_FILE, model.path, model.manifest, duration_s=1.0, warmup_s=0.5)
+    own = os.sched_getaffinity(0)
+    pin = (max(own),)  # the agent pinned to one CPU, this process on the others (as --agent-cpus does)
+    result = run_bench(
+        FLEET_FILE, MISSION_FILE, model.path, model.manifest, duration_s=1.0, warmup_s=0.5, agent_cpus=pin
+    )
+    assert os.sched_getaffinity(0) == own and result["agent_cpus"] == list(pin)
     json.dumps(result)
     assert set(result) >= {"latency_us", "inference_us", "frames"}
     lat, inf = result["latency_us"], result["inference_us"]
