@@ -853,8 +853,52 @@ def decode(cls: type, payload: bytes) -> Any:
         raise _bad(f"{cls.__name__}: {type(exc).__name__}: {str(exc)[:80]}") from None
 
 
+# The mocap frame is the agents' hot path (100 Hz, every body of the arena). Frames as `encode` writes them (keys
+# sorted) take a fast path: the C decoder returns every object as its list of (key, value) pairs, so a frame whose
+# keys are exactly the canonical ones in canonical order has no duplicate and no missing or unknown field, with no
+# Python call per object; each field is then checked by the same functions as on the general path. Any other
+# frame (other key order, or anything wrong) goes the general way, which also words the error.
+_PAIRS_DECODER = json.JSONDecoder(parse_constant=_reject_constant, object_pairs_hook=list)
+_FRAME_ORDER = ("bodies", "seq", "t_ns", "v")
+_BODY_ORDER = ("id", "kind", "position_m", "valid", "velocity_mps")
+
+
+def _fast_frame(payload: Any) -> MocapFrame | None:
+    """The frame, if `payload` is a canonical, valid one; None sends it the general way."""
+    if type(payload) is not bytes or len(payload) > MAX_PAYLOAD_BYTES:
+        return None
+    top = _PAIRS_DECODER.decode(str(payload, "utf-8"))
+    if type(top) is not list or len(top) != 4 or tuple(k for k, _ in top) != _FRAME_ORDER:
+        return None
+    (_, raw_bodies), (_, seq), (_, t_ns), (_, version) = top
+    if type(version) is not int or version != PROTOCOL_VERSION:
+        return None
+    if type(raw_bodies) is not list or len(raw_bodies) > MAX_BODIES:
+        return None
+    bodies = []
+    for raw in raw_bodies:
+        if type(raw) is not list or len(raw) != 5:
+            return None
+        (k0, id_), (k1, kind), (k2, position), (k3, valid), (k4, velocity) = raw
+        if (k0, k1, k2, k3, k4) != _BODY_ORDER:
+            return None
+        id_, kind, position, velocity, valid = _body_fields(id_, kind, position, velocity, valid)
+        b = _new(MocapBody)
+        _set(b, "id", id_)
+        _set(b, "kind", kind)
+        _set(b, "position_m", position)
+        _set(b, "velocity_mps", velocity)
+        _set(b, "valid", valid)
+        bodies.append(b)
+    return MocapFrame(seq, t_ns, tuple(bodies))
+
+
 def decode_mocap_frame(payload: bytes) -> MocapFrame:
-    return decode(MocapFrame, payload)
+    try:
+        frame = _fast_frame(payload)
+    except (ProtocolError, TypeError, ValueError, KeyError, IndexError, AttributeError, RecursionError):
+        frame = None  # the general path decides, and words the error
+    return frame if frame is not None else decode(MocapFrame, payload)
 
 
 def decode_robot_command(payload: bytes) -> RobotCommand:

@@ -570,3 +570,61 @@ def test_action_range_matches_the_shared_spec():
 
     assert protocol.N_ACTIONS == spec.N_ACTIONS
     assert protocol.SCHEMAS[RobotCommand.SCHEMA_NAME]["properties"]["action"]["maximum"] == spec.N_ACTIONS - 1
+
+
+# --- The mocap frame's fast path (canonical key order) against the general one -------------------------------
+
+
+def _general_frame(payload: bytes) -> protocol.MocapFrame:
+    return protocol.decode(protocol.MocapFrame, payload)
+
+
+def test_fast_frame_path_decodes_canonical_frames_as_the_general_path_does():
+    frame = protocol.MocapFrame(
+        7,
+        123,
+        (
+            protocol.MocapBody("r1", "robot", (0.1, -0.2), (0.3, 0.0)),
+            protocol.MocapBody("t1", "target", (1.0, 2.0), None, valid=False),
+        ),
+    )
+    payload = protocol.encode(frame)
+    assert protocol._fast_frame(payload) == frame  # canonical: the fast path takes it
+    assert protocol.decode_mocap_frame(payload) == _general_frame(payload) == frame
+    # Other key orders are valid JSON objects too: the general path takes them.
+    obj = json.loads(payload)
+    obj["bodies"] = [dict(reversed(list(b.items()))) for b in obj["bodies"]]
+    shuffled = json.dumps(dict(reversed(list(obj.items())))).encode()
+    assert protocol._fast_frame(shuffled) is None
+    assert protocol.decode_mocap_frame(shuffled) == frame
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda t: t.replace('"kind":"robot"', '"kind":"robot","kind":"target"'),  # duplicate field
+        lambda t: t.replace('"seq":7', '"seq":-7'),
+        lambda t: t.replace('"v":1', '"v":2'),
+        lambda t: t.replace('"id":"r1"', '"id":"r 1"'),
+        lambda t: t.replace("[0.1,-0.2]", "[0.1,NaN]"),
+        lambda t: t.replace("[0.1,-0.2]", '{"x":0.1,"y":-0.2}'),
+        lambda t: t.replace('"valid":true', '"valid":1'),
+        lambda t: t.replace('"id":"t1"', '"id":"r1"'),  # duplicate body id
+    ],
+)
+def test_fast_frame_path_rejects_what_the_general_path_rejects_with_its_words(edit):
+    frame = protocol.MocapFrame(
+        7,
+        123,
+        (
+            protocol.MocapBody("r1", "robot", (0.1, -0.2), (0.3, 0.0)),
+            protocol.MocapBody("t1", "target", (1.0, 2.0), None),
+        ),
+    )
+    bad = edit(protocol.encode(frame).decode()).encode()
+    assert bad != protocol.encode(frame)
+    with pytest.raises(protocol.WireError) as general:
+        _general_frame(bad)
+    with pytest.raises(protocol.WireError) as fast:
+        protocol.decode_mocap_frame(bad)
+    assert (fast.value.reason, str(fast.value)) == (general.value.reason, str(general.value))
