@@ -30,10 +30,15 @@ class StageConfig:
     robot_lag_max_s: float = 0.0  # domain randomization (not in the paper): each env slot of the stage gets a
     # base lag drawn uniformly in [0, this] [s] (sim.vecenv `robot_lag_s`, like the plant's motor_tau_s), in
     # training and in the stage's greedy evaluations; 0: the paper's MPE dynamics
+    bc_coef: float = (
+        0.0  # PPO updates of this stage add bc_coef x the cross-entropy between the actor and the
+    )
+    # stage's expert's action on each rollout state (an imitation anchor, as in DAPG, Rajeswaran et al. 2018):
+    # PPO from an imitated actor drifted away from it and lost success here; 0: plain PPO
     expert_robot_horizon_s: float = 0.0  # DAgger expert's ORCA horizon between robots in this stage [s]
     # (0: sim.baseline's 0.2 s; the horizon against targets stays 0.2 s). The expert with 0.1 s passes
-    # 77% at target speed 0.8 against 47% with 0.2 s (robots pack closer round a fleeing target), 99.0 / 99.7%
-    # at 0.0 / 0.4 (`meca eval --policy expert --expert-robot-horizon-s 0.1`)
+    # 76.2% at target speed 0.8 against 46.5% with 0.2 s (robots pack closer round a fleeing target), and
+    # 99.4 / 99.7% at 0.0 / 0.4 (`meca eval --policy expert --expert-robot-horizon-s 0.1 --seeds 5`)
 
 
 @dataclass(frozen=True)

@@ -251,7 +251,8 @@ class Trainer:
         return float(np.mean(losses))
 
     # --- DAgger warm start -------------------------------------------------------------------------------
-    def _dagger_iteration(self, stage: int) -> dict:
+    def _stage_expert(self, stage: int) -> NodrlPolicy:
+        """The stage's centralized expert (DAgger labels, and PPO's imitation term); made once per stage."""
         c, d = self.cfg, self.cfg.dagger
         if self.expert is None:
             horizon = c.stages[stage].expert_robot_horizon_s
@@ -267,7 +268,11 @@ class Trainer:
                     else {}
                 ),
             )
-        expert = self.expert
+        return self.expert
+
+    def _dagger_iteration(self, stage: int) -> dict:
+        c, d = self.cfg, self.cfg.dagger
+        expert = self._stage_expert(stage)
         obs = self.env_obs
         bufs = {k: [] for k in spec.OBS_KEYS}
         labels = []
@@ -345,10 +350,14 @@ class Trainer:
         m_label = np.zeros((T, B, N, c.n_targets, 2), np.float32)
         m_mask = np.zeros((T, B, N, c.n_targets), np.float32)
         stats = {"success": [], "success_strict": [], "return": [], "collision": []}
+        expert = self._stage_expert(self.state.stage) if c.stages[self.state.stage].bc_coef > 0 else None
+        expert_actions = np.zeros((T, B, N), np.int64) if expert is not None else None
         for t in range(T):
             for k in obs:
                 store[k][t] = obs[k]
             world_t = self.env.world
+            if expert is not None:  # what the expert would do here (labels of the imitation term)
+                expert_actions[t] = expert(world_t)
             snap_pos = (world_t.robot_pos.copy(), world_t.target_pos.copy())
             a, lp, v = self._act(to_torch(obs))
             actions[t], logps[t], values[t] = a.numpy(), lp.numpy(), v.numpy()
@@ -368,6 +377,8 @@ class Trainer:
                 _, _, fv = self._act(to_torch(fo))
                 boot[t, trunc] = c.gamma * self._denorm(fv.numpy())
             if done.any():
+                if expert is not None:
+                    expert.reset(done)
                 ep = info["episode"]
                 stats["success"].extend(ep["success_paper"].tolist())
                 stats["success_strict"].extend(ep["success_strict"].tolist())
@@ -385,6 +396,7 @@ class Trainer:
             last_value=self._denorm(last_v.numpy()),
             m_label=m_label,
             m_mask=m_mask,
+            expert_actions=expert_actions,
             stats=stats,
         )
 
@@ -415,9 +427,13 @@ class Trainer:
         b_logp = torch.from_numpy(ro["logps"].reshape(T * B, N))
         b_adv = torch.from_numpy(adv.reshape(T * B, N))
         b_ret = torch.from_numpy(ret_n.reshape(T * B, N).astype(np.float32))
+        bc_coef = c.stages[min(self.state.stage, len(c.stages) - 1)].bc_coef
+        b_exp = None
+        if bc_coef > 0 and ro.get("expert_actions") is not None:
+            b_exp = torch.from_numpy(ro["expert_actions"].reshape(T * B, N))
         n_units = T * B
         mb = n_units // c.minibatches
-        pl, vl, ent, kl, cf = [], [], [], [], []
+        pl, vl, ent, kl, cf, bcl = [], [], [], [], [], []
         for _ in range(c.epochs):
             perm = torch.randperm(n_units, generator=self.gen)
             for start in range(0, n_units, mb):
@@ -437,8 +453,13 @@ class Trainer:
                 v_loss = 0.5 * ((value - b_ret[idx]) ** 2).mean()
                 self.opt_actor.zero_grad()
                 self.opt_critic.zero_grad()
+                loss = pg_loss - c.ent_coef * entropy + v_loss
+                if b_exp is not None:  # stay near the expert: cross-entropy to its action here
+                    bc_loss = F.cross_entropy(logits, b_exp[idx].reshape(-1))
+                    loss = loss + bc_coef * bc_loss
+                    bcl.append(bc_loss.item())
                 if train_actor:
-                    (pg_loss - c.ent_coef * entropy + v_loss).backward()
+                    loss.backward()
                     torch.nn.utils.clip_grad_norm_(self.actor.policy_parameters(), c.max_grad_norm)
                 else:
                     v_loss.backward()
@@ -466,6 +487,7 @@ class Trainer:
             approx_kl=np.mean(kl),
             clipfrac=np.mean(cf),
             movement_loss=m_loss,
+            **({"imitation_loss": float(np.mean(bcl))} if bcl else {}),
         )
 
     # --- evaluation --------------------------------------------------------------------------------------

@@ -99,3 +99,22 @@ def test_a_stage_can_give_the_dagger_expert_a_shorter_robot_horizon(tmp_path):
         tr._dagger_iteration(stage)
         assert tr.expert.config.time_horizon_s == robot_h
         assert tr.expert.config.time_horizon_target_s in (None, 0.2)  # targets keep the default horizon
+
+
+def test_a_ppo_stage_with_bc_coef_adds_the_experts_cross_entropy(tmp_path):
+    stages = (StageConfig(target_speed=0.4, dagger_iters=0, updates=2, critic_warmup=0, bc_coef=0.5),)
+    tr = Trainer(_tiny(stages=stages, eval_episodes=0), tmp_path)
+    tr.env = tr._make_env(0)
+    tr.env_obs = tr.env.reset()
+    ro = tr._rollout()
+    assert ro["expert_actions"].shape == ro["actions"].shape
+    assert ro["expert_actions"].min() >= 0 and ro["expert_actions"].max() < 5
+    out = tr._ppo_update(ro)
+    assert 0.0 < out["imitation_loss"] < 10.0
+    plain = Trainer(
+        _tiny(stages=(dataclasses.replace(stages[0], bc_coef=0.0),), eval_episodes=0), tmp_path / "p"
+    )
+    plain.env = plain._make_env(0)
+    plain.env_obs = plain.env.reset()
+    ro = plain._rollout()
+    assert ro["expert_actions"] is None and "imitation_loss" not in plain._ppo_update(ro)
