@@ -1,9 +1,17 @@
-# MECA-DRL-RG on N=6, K=2, L=2 through the paper's speed curriculum (IV-C) with the issue-4 levers, each named:
-# a DAgger warm start from the centralized expert (sim.baseline.NodrlPolicy with slots at 0.15 m, target
-# feed-forward and dithering: `meca eval --policy expert`), then MAPPO with the success-aligned reward (paper
-# reward + per-robot terms + success bonus + contact penalty); later stages keep replaying the earlier speeds so
-# that the one shipped model handles all four; each stage hands its best greedy actor (success - 0.25 x contact
-# rate) to the next. Width 128 as printed (IV-B).
+# The shipped model's training (deploy/models/meca_rg.onnx, issue 4): imitation only, no PPO. DAgger of the
+# centralized expert (sim.baseline.NodrlPolicy: slots at 0.15 m, target feed-forward, dithering) into the
+# paper's actor (rg, width 128), the target-movement model fitted on the same data (`dagger.train_movement`),
+# through the speed curriculum 0.0 -> 0.4 -> 0.8 with replay of earlier speeds (`mix_previous`), then a
+# consolidation stage at the missions' 0.4. From stage 2 on the expert's ORCA horizon between robots is 0.1 s
+# (`expert_robot_horizon_s`; `meca eval --policy expert --expert-robot-horizon-s 0.1`: 99.4 / 99.7 / 76.2 / 3.4
+# against 99.3 / 98.4 / 46.5 / 1.6 with the default 0.2 s): robots pack closer round a fleeing target.
+# No stage at 1.2: the expert passes ~3% there, so imitation has nothing to teach (see the README).
+# How the shipped model ran: as two runs on this 2-core machine, `meca train --config
+# deploy/train/meca_rg_imit.yaml` (stages 0-1, 22.3 min), then this file on a copy of that run
+# (`meca train --config deploy/train/meca_rg.yaml --run-dir runs/meca_rg_imit2 --resume --restage`: stages
+# 2-3, 15.3 min). A fresh `meca train --config deploy/train/meca_rg.yaml` runs the four stages in one go; it
+# differs from the two-run history only in keeping the DAgger data set across stage 1 -> 2 (a finished run
+# drops it).
 seed: 1
 arch: rg
 hidden: 128
@@ -15,6 +23,8 @@ lr: 0.0003
 ent_coef: 0.001
 eval_episodes: 256
 select_collision_weight: 0.25
+checkpoint_every_s: 120
+torch_threads: 2
 reward:
   mode: aligned
   success_bonus: 10.0
@@ -22,8 +32,9 @@ reward:
 dagger:
   steps_per_iter: 50
   epochs: 2
+  train_movement: true
 stages:
-  - {target_speed: 0.0, dagger_iters: 10, updates: 80}
-  - {target_speed: 0.4, dagger_iters: 4, updates: 50, mix_previous: 0.25}
-  - {target_speed: 0.8, dagger_iters: 4, updates: 25, mix_previous: 0.4}
-  - {target_speed: 1.2, updates: 25, mix_previous: 0.5}
+  - {target_speed: 0.0, dagger_iters: 16, updates: 0}
+  - {target_speed: 0.4, dagger_iters: 16, updates: 0, mix_previous: 0.25}
+  - {target_speed: 0.8, dagger_iters: 16, updates: 0, mix_previous: 0.4, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.4, dagger_iters: 8, updates: 0, mix_previous: 0.5, expert_robot_horizon_s: 0.1}

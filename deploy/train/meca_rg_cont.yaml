@@ -1,9 +1,9 @@
-# Continuation of deploy/train/meca_rg.yaml (`meca train --resume --restage`): the same run, two more stages
+# Continuation of deploy/train/meca_rg_ppo.yaml (`meca train --resume --restage`): the same run, two more stages
 # of MAPPO at the speeds where the first curriculum fell short of Table I (0.8, 1.2), each replaying the earlier
 # speeds on half of the envs; then a consolidation stage at the mission's speed 0.4 that replays every earlier
 # stage's speed on 3/4 of the envs (0.0 12.5%, 0.4 37.5%, 0.8 25%, 1.2 25%), because the 0.8 / 1.2 stages
-# cost the low speeds a few points. Everything but the stages equals meca_rg.yaml (--restage refuses any
-# other change). Ran in session 2 from runs/meca_rg/checkpoint.pt (the run of meca_rg.yaml); not shipped,
+# cost the low speeds a few points. Everything but the stages equals meca_rg_ppo.yaml (--restage refuses any
+# other change). Ran in session 2 from runs/meca_rg/checkpoint.pt (the run of meca_rg_ppo.yaml); not shipped,
 # because it lost more at 0.0 / 0.4 than it gained at 0.8 / 1.2 (issue 4's note has the meca eval figures).
 seed: 1
 arch: rg

@@ -1,8 +1,8 @@
-# Continuation of deploy/train/meca_rg.yaml (`meca train --resume --restage` from that run's checkpoint):
+# Continuation of deploy/train/meca_rg_ppo.yaml (`meca train --resume --restage` from that run's checkpoint):
 # a fine-tuning stage at the mission's speed 0.4 with the robots' base lag randomized per env slot in
 # [0, 0.08] s (sim.vecenv robot_lag_s: the pymunk plant's bases follow their setpoints with a 50 ms lag, which
 # costs the shipped model about 3 points in `meca eval --robot-lag-s 0.05`), replaying the earlier stages'
-# speeds on half of the envs. Everything but the stages equals meca_rg.yaml (--restage refuses any other change).
+# speeds on half of the envs. Everything but the stages equals meca_rg_ppo.yaml (--restage refuses any other change).
 seed: 1
 arch: rg
 hidden: 128

@@ -1,4 +1,4 @@
-# meca_rg.yaml at width 64 instead of the printed 128 (issue 4 allows a narrower actor, reported beside the
+# meca_rg_ppo.yaml at width 64 instead of the printed 128 (issue 4 allows a narrower actor, reported beside the
 # reference), with dagger.train_movement on (without it this width collapsed at the start of PPO). Tried for the
 # onboard inference budget of issue 5; measured: about as slow per 10 Hz call as width 128 (README "Benchmarks").
 seed: 1

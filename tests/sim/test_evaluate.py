@@ -56,7 +56,8 @@ def test_baseline_beats_random_on_static_targets():
 
 
 def test_expert_with_a_shorter_robot_horizon_encircles_more_fleeing_targets():
-    # The DAgger stage switch expert_robot_horizon_s (measured over 1000 episodes: 78.8% against 46.5%).
+    # The DAgger stage switch expert_robot_horizon_s (`meca eval --policy expert
+    # --expert-robot-horizon-s 0.1 --speeds 0.8 --episodes 500 --seeds 5`: 76.2% against 46.5% with 0.2 s).
     default = evaluate("expert", 6, 2, 2, 0.8, episodes=200, seeds=1)
     short = evaluate("expert", 6, 2, 2, 0.8, episodes=200, seeds=1, expert_robot_horizon_s=0.1)
     assert short.success_rate > default.success_rate + 0.15

@@ -1,12 +1,12 @@
-# Imitation continued to target speed 0.8 (issue 4, session 4). `meca train --config deploy/train/meca_rg_imit2.yaml
-# --run-dir runs/meca_rg_imit2 --resume --restage` on a copy of runs/meca_rg_imit (meca_rg_imit.yaml's finished run:
-# stages 0 and 1 are its stages, unchanged). Stage 2 imitates at 0.8 an expert whose ORCA horizon between robots is
-# 0.1 s (`meca eval --policy expert --expert-robot-horizon-s 0.1`: 99.1 / 99.9 / 78.8 / 3.2 against the default
-# expert's 99.3 / 98.4 / 46.5 / 1.6), with 40% of the envs replaying 0.0 and 0.4; stage 3 consolidates at 0.4 with
-# the same expert. No PPO.
+# deploy/train/meca_rg.yaml with the entity encoders reading velocities too (`use_entity_velocity: true`;
+# the paper's f2..f4 see positions only). A question for issue 4: how much of the gap between the imitated
+# actor (97.2 / 95.5% at 0.0 / 0.4) and its expert (99.3-99.7%) is the actor not seeing the neighbours' and
+# targets' velocities that the expert uses? The observation already carries them (the agents estimate them from
+# the mocap frames); the network ignores them unless this switch is on. One fresh run of all four stages.
 seed: 1
 arch: rg
 hidden: 128
+use_entity_velocity: true
 n_envs: 128
 n_steps: 50
 epochs: 4
