@@ -701,8 +701,8 @@ class Agent:
 
 def pin_cpus(cpus: tuple[int, ...]) -> None:
     """Restrict this process's calling thread (and the threads it starts afterwards) to `cpus`; ConfigError
-    when one is not available to it. On a robot's computer this keeps the agent on cores that the rest of
-    the system leaves alone (its caches stay warm between ticks)."""
+    when one is not available to it. On a robot's computer: cores that the rest of the system leaves alone
+    (on this project's 2-core test host, `meca bench onboard --agent-cpus 1` measured no difference)."""
     available = os.sched_getaffinity(0)
     missing = sorted(set(cpus) - available)
     if not cpus or missing:

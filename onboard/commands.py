@@ -194,7 +194,7 @@ def _register_onboard(sub: argparse._SubParsersAction, formatter_class: type[arg
         type=cpu_list,
         metavar="LIST",
         help="pin the agent (and its zenoh and onnxruntime threads) to these CPUs, e.g. 3 or 2,3 or 2-3\n"
-        "(default: any); keeps its caches warm between ticks on a computer that runs other work",
+        "(default: any), e.g. cores the rest of the robot's computer leaves alone",
     )
     agent.set_defaults(func=_onboard)
 
