@@ -1,17 +1,15 @@
-# The shipped model's training (deploy/models/meca_rg.onnx, issue 4): imitation only, no PPO. DAgger of the
-# centralized expert (sim.baseline.NodrlPolicy: slots at 0.15 m, target feed-forward, dithering) into the
-# paper's actor (rg, width 128), the target-movement model fitted on the same data (`dagger.train_movement`),
-# through the speed curriculum 0.0 -> 0.4 -> 0.8 with replay of earlier speeds (`mix_previous`), then a
-# consolidation stage at the missions' 0.4. From stage 2 on the expert's ORCA horizon between robots is 0.1 s
-# (`expert_robot_horizon_s`; `meca eval --policy expert --expert-robot-horizon-s 0.1`: 99.4 / 99.7 / 76.2 / 3.4
-# against 99.3 / 98.4 / 46.5 / 1.6 with the default 0.2 s): robots pack closer round a fleeing target.
-# No stage at 1.2: the expert passes ~3% there, so imitation has nothing to teach (see the README).
-# How the shipped model ran: as two runs on this 2-core machine, `meca train --config
-# deploy/train/meca_rg_imit.yaml` (stages 0-1, 22.3 min), then this file on a copy of that run
-# (`meca train --config deploy/train/meca_rg.yaml --run-dir runs/meca_rg_imit2 --resume --restage`: stages
-# 2-3, 15.3 min). A fresh `meca train --config deploy/train/meca_rg.yaml` runs the four stages in one go; it
-# differs from the two-run history only in keeping the DAgger data set across stage 1 -> 2 (a finished run
-# drops it).
+# The shipped model's training (deploy/models/meca_rg.onnx, issue 4): the four DAgger stages of
+# meca_rg_dagger.yaml (imitation of the centralized expert through 0.0 -> 0.4 -> 0.8 -> 0.4, see there), then
+# MAPPO at the missions' 0.4 with half of the envs replaying the earlier stages' speeds (0.0, 0.4, 0.8), the
+# aligned reward, and an imitation anchor: each PPO loss adds bc_coef x the cross-entropy to the expert's action
+# on every rollout state (`bc_coef`, as in DAPG). Plain PPO from an imitated actor lowered success here (README);
+# anchored it keeps the low speeds and improves them a little. Stage 4: 30 updates, bc_coef 0.5 (8 critic-only
+# first: imitation leaves the critic untrained); stage 5: 100 updates, bc_coef 0.2.
+# How it ran on this 2-core machine: meca_rg_dagger.yaml's two runs (37.6 min), then this file on a copy of
+# that run, twice (`meca train --config deploy/train/meca_rg.yaml --run-dir runs/meca_rg_bc --resume --restage`;
+# stage 4 in 4.2 min, then stage 5, added to the file after stage 4 had run, in 14.2 min): 56.0 min and
+# 7,142,400 agent-samples in all. A fresh run of this file runs the six stages in one go (keeping the DAgger
+# data set across stage 1 -> 2, which the history's stop dropped).
 seed: 1
 arch: rg
 hidden: 128
@@ -38,3 +36,5 @@ stages:
   - {target_speed: 0.4, dagger_iters: 16, updates: 0, mix_previous: 0.25}
   - {target_speed: 0.8, dagger_iters: 16, updates: 0, mix_previous: 0.4, expert_robot_horizon_s: 0.1}
   - {target_speed: 0.4, dagger_iters: 8, updates: 0, mix_previous: 0.5, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.4, updates: 30, critic_warmup: 8, mix_previous: 0.5, bc_coef: 0.5, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.4, updates: 100, critic_warmup: 0, mix_previous: 0.5, bc_coef: 0.2, expert_robot_horizon_s: 0.1}

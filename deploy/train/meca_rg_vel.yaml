@@ -1,4 +1,4 @@
-# deploy/train/meca_rg.yaml with the entity encoders reading velocities too (`use_entity_velocity: true`;
+# deploy/train/meca_rg_dagger.yaml with the entity encoders reading velocities too (`use_entity_velocity: true`;
 # the paper's f2..f4 see positions only). A question for issue 4: how much of the gap between the imitated
 # actor (97.2 / 95.5% at 0.0 / 0.4) and its expert (99.3-99.7%) is the actor not seeing the neighbours' and
 # targets' velocities that the expert uses? The observation already carries them (the agents estimate them from
