@@ -50,6 +50,7 @@ class Flight:
     truth: list[tuple[int, dict]] = field(default_factory=list)
     alive: list[tuple[int, dict]] = field(default_factory=list)
     estops: list[int] = field(default_factory=list)  # signed e-stops
+    stops: list[int] = field(default_factory=list)  # signed stops (the ground's verdict, sent to the agents)
     frames: list[int] = field(default_factory=list)  # mocap frames: their capture time t_ns
 
     @classmethod
@@ -64,8 +65,11 @@ class Flight:
                     f.states.append((t, decode_mission_state(msg.data)))
                 elif topic == keys.mission(fleet):
                     try:
-                        if decode_signed_mission(msg.data).command.kind == "estop":
+                        kind = decode_signed_mission(msg.data).command.kind
+                        if kind == "estop":
                             f.estops.append(t)
+                        elif kind == "stop":
+                            f.stops.append(t)
                     except ProtocolError:
                         continue
                 elif topic == keys.plant_truth(fleet):
@@ -194,7 +198,10 @@ def test_300_ms_mocap_dropout_holds_every_agent_which_resume_and_the_mission_rea
         resumed = next(t for t, c in cmds if t > hold and c.mode == "run")
         assert resumed - gap_end <= 350 * MS, f"{rid} resumed {(resumed - gap_end) / MS:.0f} ms after the gap"
         assert any(moving(c) for t, c in cmds if t >= resumed)
-        assert all(st.state in ("RUNNING", "HOLD") for t, st in f.statuses[rid] if gap_start < t < f.end_ns)
+        # Until the verdict: the ground sends its stop before it publishes the final mission state, so an
+        # agent's STOPPED status can be logged just before end_ns.
+        verdict = min([f.end_ns, *(t for t in f.stops if t > f.running_ns)])
+        assert all(st.state in ("RUNNING", "HOLD") for t, st in f.statuses[rid] if gap_start < t < verdict)
     # The mission goes on through the dropout and reaches its verdict (success, or the time limit).
     assert any(st.state == "RUNNING" for t, st in f.states if t > gap_end)
     assert f.final.state in ("SUCCEEDED", "TIMED_OUT"), f.final
