@@ -729,9 +729,12 @@ def _loads(name: str, payload: Any) -> dict[str, Any]:
 
 def _body_from(obj: Any) -> MocapBody:
     o = _fields("body", obj, _BODY_KEYS)
-    id_, kind, position, velocity, valid = _body_fields(
-        o["id"], o["kind"], o["position_m"], o["velocity_mps"], o["valid"]
-    )
+    return _checked_body(o["id"], o["kind"], o["position_m"], o["velocity_mps"], o["valid"])
+
+
+def _checked_body(id_: Any, kind: Any, position: Any, velocity: Any, valid: Any) -> MocapBody:
+    """A MocapBody from raw field values, checked once by _body_fields."""
+    id_, kind, position, velocity, valid = _body_fields(id_, kind, position, velocity, valid)
     # Bypasses __init__/__post_init__, which would run _body_fields again: bodies are the hot path.
     b = _new(MocapBody)
     _set(b, "id", id_)
@@ -882,14 +885,7 @@ def _fast_frame(payload: Any) -> MocapFrame | None:
         (k0, id_), (k1, kind), (k2, position), (k3, valid), (k4, velocity) = raw
         if (k0, k1, k2, k3, k4) != _BODY_ORDER:
             return None
-        id_, kind, position, velocity, valid = _body_fields(id_, kind, position, velocity, valid)
-        b = _new(MocapBody)
-        _set(b, "id", id_)
-        _set(b, "kind", kind)
-        _set(b, "position_m", position)
-        _set(b, "velocity_mps", velocity)
-        _set(b, "valid", valid)
-        bodies.append(b)
+        bodies.append(_checked_body(id_, kind, position, velocity, valid))
     return MocapFrame(seq, t_ns, tuple(bodies))
 
 
