@@ -37,9 +37,9 @@ class NodrlConfig:
     target_feedforward: bool = True  # add the target's velocity to the preferred velocity
     time_horizon_s: float = 0.2  # ORCA horizon for robots and targets
     time_horizon_obst_s: float = 0.2  # ORCA horizon for obstacles
-    # ORCA horizon against the targets (None: time_horizon_s). A shorter one lets robots close in on a fleeing
-    # target (robot-target contact is allowed: the paper's reward only penalises it), keeping the robot-robot
-    # horizon that keeps robots apart.
+    # ORCA horizon against the targets (None: time_horizon_s), so that the robot-robot horizon can change alone
+    # (a DAgger stage's expert_robot_horizon_s keeps the targets at 0.2 s). Shortening only this one did not
+    # change success at target speed 0.8 (session 4 sweep); shortening the robot-robot one did (46% -> 76%).
     time_horizon_target_s: float | None = None
     safety_margin_m: float = 0.03  # added to the robot radius in ORCA and in the blocked-slot test
     neighbor_dist_m: float = 1.0  # ORCA ignores robots and targets farther than this
