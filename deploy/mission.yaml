@@ -27,9 +27,12 @@ arena:
 rho_m: 0.2
 d_thred_m: 0.05
 target_max_speed_mps: 0.4
+# How the simulated plant's targets flee (onboard/targets.py): `calibrated` is the preset fitted to the paper's
+# baseline numbers; real targets ignore it. A model records the preset it was trained on.
+target_escape: calibrated
 # T_max = 50 policy steps of 0.1 s.
 time_limit_s: 5.0
-# paper: every group member within D_thred + rho of its target and near its neighbours (the paper's test);
+# paper: every group member within D_thred + rho of its target and near its cyclic neighbours (IV-A);
 # strict: also the target inside the group's convex hull, with even spacing.
 success: paper
 

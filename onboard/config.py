@@ -24,6 +24,7 @@ from typing import Any
 import yaml
 
 from onboard.errors import ConfigError
+from onboard.targets import DEFAULT_TARGETS, parse_targets
 
 FILEVERSION = 1
 # B of the paper: the smallest group around one target (equals onboard.spec.B_MIN; a test keeps them equal).
@@ -422,6 +423,8 @@ class MissionConfig:
     rho_m: float = _f(_Num(0.0, 2.0, lo_open=True), 0.2)  # encirclement radius rho
     d_thred_m: float = _f(_Num(0.0, 1.0, lo_open=True), 0.05)  # success tolerance D_thred
     target_max_speed_mps: float = _f(_Num(0.0, 5.0), 0.4)  # targets' speed cap (0: static targets)
+    # the simulated targets' escape dynamics (onboard.targets): an alias or a preset name; real targets ignore it
+    target_escape: str = _f(_Str(), DEFAULT_TARGETS)
     time_limit_s: float = _f(_Num(0.0, 3600.0, lo_open=True), 5.0)  # T_max = 50 steps of 0.1 s
     success: str = _f(_Str(choices=("paper", "strict")), "paper")  # success criterion (DESIGN section 5)
     mocap_rate_hz: float = _f(_Num(50.0, 360.0), 100.0)  # mocap frames per second
@@ -484,6 +487,10 @@ def load_mission(path: str | os.PathLike[str]) -> MissionConfig:
         if not cfg.arena.contains(*obstacle.position_m):
             x, y = obstacle.position_m
             raise ctx.fail(f"obstacles[{i}].position_m", f"[{x:g}, {y:g}] is outside the arena")
+    try:
+        parse_targets(cfg.target_escape)
+    except ValueError as exc:
+        raise ctx.fail("target_escape", str(exc)) from None
     steps = cfg.time_limit_s * cfg.policy_rate_hz
     if abs(steps - round(steps)) > 1e-6:
         raise ctx.fail(

@@ -48,6 +48,7 @@ METADATA_INFO = (
     "actor_config",
     "train_config_sha256",
     "software_version",
+    "target_escape",
 )
 
 
@@ -178,6 +179,12 @@ class PolicyModel:
     def pads(self) -> dict[str, int]:
         """Padded sizes the model was trained with: {"robots": R, "targets": K, "obstacles": L}."""
         return {kind: int(self.metadata[key]) for kind, key in METADATA_PADS.items()}
+
+    @property
+    def target_escape(self) -> str:
+        """The escape preset (onboard.targets canonical name) the model was trained on; models exported
+        before the metadata had it were trained on mpe-f5's dynamics."""
+        return self.metadata.get("target_escape", "vertex-f5-norm")
 
     @property
     def arch(self) -> str:

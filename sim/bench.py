@@ -21,7 +21,7 @@ def run_env_bench(
     n_obstacles: int = 2,
     seconds: float = 2.0,
     target_speed: float | tuple[float, float] = (0.0, 0.6),
-    escape: str = "voronoi_vertex",
+    targets: str = "calibrated",
     seed: int = 0,
 ) -> list[dict]:
     """Time VecEnv.step (physics, escape, assignment, reward, success, contacts, observations, auto-reset).
@@ -32,7 +32,9 @@ def run_env_bench(
     """
     results = []
     for b in batches:
-        env = VecEnv(b, n_robots, n_targets, n_obstacles, target_speed=target_speed, seed=seed, escape=escape)
+        env = VecEnv(
+            b, n_robots, n_targets, n_obstacles, target_speed=target_speed, seed=seed, targets=targets
+        )
         rng = np.random.default_rng(seed)
         pool = rng.integers(0, 5, size=(_ACTION_POOL, b, n_robots))
         env.reset()

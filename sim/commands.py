@@ -69,6 +69,33 @@ def register(sub, fmt) -> None:
         help="--policy expert only: its ORCA horizon between robots [s] (0: the default 0.2; a DAgger\n"
         "stage's expert_robot_horizon_s)",
     )
+    p.add_argument(
+        "--expert-slot-radius",
+        type=_pos_float,
+        default=0.15,
+        help="--policy expert only: its ring radius [m] (default 0.15; rho = 0.2 makes strict rings)",
+    )
+    p.add_argument(
+        "--targets",
+        default="calibrated",
+        metavar="PRESET",
+        help="the targets' escape preset (onboard/targets.py): calibrated (default), mpe-f5, or a name\n"
+        "<rule>-f<force>-<norm|axis>[-s<radius>] such as vertex-f2-axis",
+    )
+    p.add_argument(
+        "--paper-pairs",
+        choices=("neighbour", "all"),
+        default="neighbour",
+        help="member pairs of the paper criterion: cyclic neighbours around the target (default) or every\n"
+        "pair (the literal reading, which fails even rings of four)",
+    )
+    p.add_argument(
+        "--criterion",
+        choices=("paper", "strict"),
+        default="paper",
+        help="the success test that ends an episode (default paper, as the paper's evaluation; strict for\n"
+        "the ring model a strict mission flies); both rates are reported at the episode's end",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(func=_eval)
 
@@ -237,7 +264,7 @@ def _register_plant(sim_sub, fmt) -> None:
         description=(
             "Stand in for the robots and the mocap system until SIGINT/SIGTERM. Robots are pymunk discs that\n"
             "track their command topics' velocity setpoints through a first-order motor lag with a force\n"
-            "limit, and brake when commands stop; targets flee with the training env's escape rule (while the\n"
+            "limit, and brake when commands stop; targets flee by the mission's escape preset (while the\n"
             "mission is RUNNING by default); obstacles and arena walls are static; physics at 400 Hz.\n"
             "Publishes raw mocap (positions only, by body name) at the mission's mocap rate with optional\n"
             "noise, latency, dropout and occlusion, and ground truth (contacts, minimum separations) at 10 Hz.\n"
@@ -287,7 +314,12 @@ def _register_plant(sim_sub, fmt) -> None:
         "--cmd-timeout-s", type=_pos_float, default=0.3, help="brake when the newest command is older [s]"
     )
     p.add_argument("--substep-hz", type=_pos_float, default=400.0, help="physics substeps per second")
-    p.add_argument("--escape", default="voronoi_vertex", help="target escape rule (sim.escape)")
+    p.add_argument(
+        "--target-escape",
+        metavar="PRESET",
+        help="the targets' escape preset (onboard/targets.py: calibrated, mpe-f5 or a name such as "
+        "vertex-f2-axis; default: the mission's target_escape)",
+    )
     p.add_argument("--truth-rate-hz", type=_pos_float, default=10.0, help="ground truth publication rate")
     p.add_argument("--duration", type=_pos_float, metavar="S", help="stop after S seconds of clock time")
     p.add_argument("--node-id", default="sim", help="liveliness id meca/<fleet>/alive/plant/<id>")
@@ -324,8 +356,8 @@ def _plant(args) -> int:
                 substep_hz=args.substep_hz,
                 motor_tau_s=args.motor_tau_s,
                 cmd_timeout_s=args.cmd_timeout_s,
-                escape=args.escape,
             ),
+            target_escape=args.target_escape,
         )
     )
 
@@ -360,8 +392,17 @@ def register_bench(bench_sub, fmt) -> None:
 
 
 def _eval(args) -> int:
-    from sim.evaluate import evaluate, format_table, results_json
+    from onboard.errors import MecaError
+    from onboard.targets import parse_targets
+    from sim.evaluate import evaluate, format_table, model_preset_warning, results_json
 
+    try:
+        targets = parse_targets(args.targets)
+    except ValueError as exc:
+        raise MecaError(f"--targets: {exc}") from None
+    warning = model_preset_warning(args.policy, targets)
+    if warning:
+        print(f"meca: warning: {warning}", file=sys.stderr)
     total = len(args.speeds) * args.seeds * args.episodes
     done = [0]
     results = []
@@ -392,12 +433,14 @@ def _eval(args) -> int:
                     on_progress=tick,
                     robot_lag_s=args.robot_lag_s,
                     expert_robot_horizon_s=args.expert_robot_horizon_s,
+                    expert_slot_radius=args.expert_slot_radius,
                     sample=args.sample,
+                    targets=targets,
+                    paper_pairs=args.paper_pairs,
+                    criterion=args.criterion,
                 )
             )
         except ValueError as exc:
-            from onboard.errors import MecaError
-
             raise MecaError(str(exc)) from None
         if not progress:
             print(f"speed {speed:.2f}: {done[0]}/{total} episodes", file=sys.stderr)
@@ -408,7 +451,8 @@ def _eval(args) -> int:
     else:
         print(
             f"policy {args.policy}, N={args.n_robots} K={args.n_targets} L={args.n_obstacles}, "
-            f"{args.episodes} episodes x {args.seeds} seeds per speed"
+            f"{args.episodes} episodes x {args.seeds} seeds per speed, targets {targets.name}, "
+            f"paper pairs: {args.paper_pairs}, episodes end on {args.criterion}"
         )
         print(format_table(results))
     return 0

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from onboard.targets import DEFAULT_TARGETS, TargetDynamics, parse_targets
 from sim.world import WorldState
 
 # A policy maps (observations (B,N,...), world) to discrete actions (B,N).
@@ -22,6 +23,7 @@ class EvalResult:
     n_targets: int
     n_obstacles: int
     target_speed: float
+    targets: str  # canonical escape preset name (onboard.targets)
     episodes: int
     success_rate: float  # paper criterion (IV-A), in [0, 1]
     success_rate_strict: float
@@ -37,12 +39,14 @@ def make_policy(
     seed: int = 0,
     sample: bool = False,
     expert_robot_horizon_s: float = 0.0,
+    expert_slot_radius: float = 0.15,
 ) -> tuple[Policy, Callable | None]:
     """Build a policy from `nodrl`, `expert`, `random` or a path to an ONNX actor. Returns (policy, reset_fn).
 
     sample: ONNX actors sample their actions from the policy (seeded by `seed`) instead of taking the argmax.
     expert_robot_horizon_s: the expert's ORCA horizon between robots (0: default), as a DAgger stage's
-    `expert_robot_horizon_s` sets it (training.mappo).
+    `expert_robot_horizon_s` sets it (training.mappo). expert_slot_radius: the expert's ring radius [m]
+    (training.config.DaggerConfig.expert_slot_radius).
     """
     if spec == "nodrl":
         from sim.baseline import NodrlPolicy
@@ -61,7 +65,9 @@ def make_policy(
             if expert_robot_horizon_s > 0
             else {}
         )
-        pol = NodrlPolicy(n_robots, n_targets, slot_radius=0.15, dither=True, safety_margin_m=0.04, **horizon)
+        pol = NodrlPolicy(
+            n_robots, n_targets, slot_radius=expert_slot_radius, dither=True, safety_margin_m=0.04, **horizon
+        )
         return (lambda obs, world: pol(world)), pol.reset
     if spec == "random":
         rng = np.random.default_rng(seed)
@@ -81,6 +87,22 @@ def make_policy(
     raise ValueError(f"unknown policy {spec!r}: expected nodrl, expert, random or a path ending in .onnx")
 
 
+def model_preset_warning(policy_spec: str, targets: str | TargetDynamics) -> str | None:
+    """A one-line warning when an ONNX policy was trained on another escape preset than `targets`."""
+    if not policy_spec.endswith(".onnx"):
+        return None
+    from onboard.model import PolicyModel
+
+    trained = PolicyModel(Path(policy_spec)).target_escape
+    want = parse_targets(targets).name
+    if trained == want:
+        return None
+    return (
+        f"{Path(policy_spec).name} was trained on targets {trained}, evaluated here on {want}: "
+        "its figures are not its own task's"
+    )
+
+
 def evaluate(
     policy_spec: str,
     n_robots: int,
@@ -94,16 +116,24 @@ def evaluate(
     sample: bool = False,
     robot_lag_s: float = 0.0,
     expert_robot_horizon_s: float = 0.0,
+    expert_slot_radius: float = 0.15,
+    targets: str | TargetDynamics = DEFAULT_TARGETS,
+    paper_pairs: str = "neighbour",
+    criterion: str = "paper",
 ) -> EvalResult:
     """Run `episodes` episodes for each of `seeds` seeds; every env slot contributes exactly one episode.
 
-    Counting only the first episode of each slot avoids biasing the rates toward short episodes.
+    Counting only the first episode of each slot avoids biasing the rates toward short episodes. targets: the
+    escape preset (onboard.targets); paper_pairs: the paper criterion's pairs (sim.vecenv.VecEnv); criterion:
+    the test that ends an episode, paper or strict (both rates are reported at that end).
     """
     from sim.vecenv import VecEnv
 
     succ, succ_s, coll, rets, lens = [], [], [], [], []
     for seed in range(seeds):
-        policy, reset = make_policy(policy_spec, n_robots, n_targets, seed, sample, expert_robot_horizon_s)
+        policy, reset = make_policy(
+            policy_spec, n_robots, n_targets, seed, sample, expert_robot_horizon_s, expert_slot_radius
+        )
         env = VecEnv(
             n_envs=episodes,
             n_robots=n_robots,
@@ -113,6 +143,9 @@ def evaluate(
             seed=10_000 + seed,
             pads=pads,
             robot_lag_s=robot_lag_s,
+            targets=targets,
+            paper_pairs=paper_pairs,
+            success_criterion=criterion,
         )
         obs = env.reset()
         finished = np.zeros(episodes, bool)
@@ -140,6 +173,7 @@ def evaluate(
         n_targets=n_targets,
         n_obstacles=n_obstacles,
         target_speed=float(target_speed),
+        targets=parse_targets(targets).name,
         episodes=int(succ_a.size),
         success_rate=float(succ_a.mean()),
         success_rate_strict=float(np.mean(succ_s)),

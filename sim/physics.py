@@ -130,12 +130,19 @@ class MpePhysics:
         return out
 
     def step(
-        self, pos: np.ndarray, vel: np.ndarray, force: np.ndarray, max_speed_mps: np.ndarray
+        self,
+        pos: np.ndarray,
+        vel: np.ndarray,
+        force: np.ndarray,
+        max_speed_mps: np.ndarray,
+        max_axis_speed_mps: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """One MPE step; returns new (pos, vel), leaving the inputs untouched.
 
         pos, vel: (B, E, 2) [m], [m/s]; force: (B, E, 2) applied (action) force [N], ignored for immovable
-        entities; max_speed_mps: (B, E) or (E,) speed cap (np.inf for none).
+        entities; max_speed_mps: (B, E) or (E,) speed cap (np.inf for none); max_axis_speed_mps: optional
+        (B, E) or (E,) cap on each velocity component (np.inf for none), applied after the norm cap and,
+        like it, before the position update (the targets' `axis` limit, onboard.targets).
         """
         p = self.params
         total = force + self.contact_forces(pos)
@@ -146,6 +153,11 @@ class MpePhysics:
         if over.any():
             # MPE's own expression, v / |v| * max_speed, on the capped entities only.
             v_new[over] = v_new[over] / speed[over][:, None] * cap[over][:, None]
+        if max_axis_speed_mps is not None:
+            axis_cap = np.broadcast_to(np.asarray(max_axis_speed_mps, dtype=np.float64), speed.shape)[
+                ..., None
+            ]
+            np.clip(v_new, -axis_cap, axis_cap, out=v_new)
         p_new = pos + v_new * p.dt_s
         if self._fixed.size:  # immovable entities keep their state
             v_new[:, self._fixed] = vel[:, self._fixed]

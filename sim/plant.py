@@ -15,12 +15,14 @@ World (SI units, world frame, z up; pymunk Space without gravity, no built-in da
   The setpoint is the newest command's velocity (clipped to the type's max_speed_mps) while the command is
   fresher than `cmd_timeout_s` (0.3 s, three policy periods) and its mode is "run"; otherwise (no command
   yet, a stale one, hold/stop/estop) the setpoint is zero: the base brakes to a stop at its force limit.
-- **Targets**: dynamic discs of MASS_KG (1 kg) fleeing with the training env's rule (`sim.escape`, batch 1):
-  force ACCEL_MPS2 (5 N per kg) along the escape direction, recomputed every `escape_period_s` (DT_S = 0.1 s,
-  from the state at that instant as the env does once per step and holds it over the step), a linear drag
-  equivalent to MPE's damping (0.25 per 0.1 s step: drag rate -ln(0.75) / 0.1 = 2.88 1/s), and the speed
-  capped at the mission's target_max_speed_mps (the force of a substep is reduced so the integrated velocity
-  never exceeds it). They flee only while `targets_active` (the node ties it to the mission: targets wait
+- **Targets**: dynamic discs of MASS_KG (1 kg) fleeing as the training env's targets do, by the scene's escape
+  preset (`onboard.targets`, the mission's `target_escape`; rule from `sim.escape`, batch 1): the preset's
+  force per kg along the escape direction (zero while no robot is within its sensing radius), recomputed
+  every `escape_period_s` (DT_S = 0.1 s, from the state at that instant as the env does once per step and
+  holds it over the step), a linear drag equivalent to MPE's damping (0.25 per 0.1 s step: drag rate
+  -ln(0.75) / 0.1 = 2.88 1/s), and the velocity capped at the mission's target_max_speed_mps by the preset's
+  limit, on the norm or on each axis (the force of a substep is reduced so the integrated velocity never
+  exceeds it). They flee only while `targets_active` (the node ties it to the mission: targets wait
   until the mission runs, as an env episode starts with the targets at rest). The escape rule sees the
   arena box centred at the origin (positions are shifted by the arena centre) with half side
   min(half width, half height) - target radius, as the env's TARGET_CENTRE_HALF_M.
@@ -77,7 +79,8 @@ import pymunk.batch
 from onboard import protocol
 from onboard.errors import ConfigError
 from onboard.protocol import RawBody, RawMocapFrame, WireError
-from onboard.spec import ACCEL_MPS2, DAMPING, DT_S, MASS_KG, SPAWN_SIDE_M
+from onboard.spec import DAMPING, DT_S, MASS_KG, SPAWN_SIDE_M
+from onboard.targets import DEFAULT_TARGETS, TargetDynamics, parse_targets
 from sim.escape import make_escape
 
 if TYPE_CHECKING:
@@ -149,9 +152,7 @@ class PlantParams:
     motor_tau_s: float = 0.05  # time constant of the base's velocity loop [s]
     cmd_timeout_s: float = 0.3  # a command older than this [s] no longer counts: the base brakes
     target_mass_kg: float = MASS_KG  # mass of every target [kg]
-    target_accel_mps2: float = ACCEL_MPS2  # escape force per unit mass [m/s^2], the env's
     target_drag_per_s: float = -math.log(1.0 - DAMPING) / DT_S  # MPE damping as a drag rate [1/s]
-    escape: str = "voronoi_vertex"  # sim.escape rule of the targets
     escape_period_s: float = DT_S  # the escape direction is recomputed this often [s]
     elasticity: float = 0.0  # of every contact
     friction: float = 0.0  # of every contact
@@ -166,7 +167,7 @@ class PlantParams:
         for name in ("robot_mass_kg", "motor_tau_s", "cmd_timeout_s", "target_mass_kg", "escape_period_s"):
             value = getattr(self, name)
             _check(0.0 < value < 1e6, f"{name} must be positive and finite, got {value}")
-        for name in ("target_accel_mps2", "target_drag_per_s", "elasticity", "friction"):
+        for name in ("target_drag_per_s", "elasticity", "friction"):
             value = getattr(self, name)
             _check(0.0 <= value < 1e6, f"{name} must be >= 0 and finite, got {value}")
         _check(
@@ -178,10 +179,6 @@ class PlantParams:
             f"wall_thickness_m must be in (0, 10), got {self.wall_thickness_m}",
         )
         _check(0.0 < self.spawn_side_m < 1e3, f"spawn_side_m must be positive, got {self.spawn_side_m}")
-        try:
-            make_escape(self.escape)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -215,7 +212,8 @@ class ObstacleSpec:
 
 @dataclass(frozen=True)
 class Scene:
-    """What the plant holds: robots, targets, obstacles, the arena box [m] and the targets' speed cap [m/s]."""
+    """What the plant holds: robots, targets, obstacles, the arena box [m], the targets' speed cap [m/s] and
+    their escape preset (onboard.targets: an alias, a name or a TargetDynamics; stored parsed)."""
 
     robots: tuple[RobotSpec, ...]
     targets: tuple[TargetSpec, ...] = ()
@@ -223,8 +221,13 @@ class Scene:
     arena_x_m: tuple[float, float] = (-1.5, 1.5)
     arena_y_m: tuple[float, float] = (-1.5, 1.5)
     target_max_speed_mps: float = 0.4
+    target_escape: str | TargetDynamics = DEFAULT_TARGETS
 
     def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "target_escape", parse_targets(self.target_escape))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         _check(len(self.robots) >= 1, "the plant needs at least one robot")
         ids = [s.id for s in (*self.robots, *self.targets, *self.obstacles)]
         _check(len(set(ids)) == len(ids), f"duplicate id among robots, targets and obstacles: {ids}")
@@ -249,6 +252,7 @@ class Scene:
             arena_x_m=tuple(mission.arena.x_m),
             arena_y_m=tuple(mission.arena.y_m),
             target_max_speed_mps=mission.target_max_speed_mps,
+            target_escape=mission.target_escape,
         )
 
     @property
@@ -366,7 +370,11 @@ class Plant:
         self._robot_vmax = np.array([r.max_speed_mps for r in scene.robots])
         self._robot_fmax = np.array([r.max_accel_mps2 for r in scene.robots]) * params.robot_mass_kg
         self._motor_gain = -math.expm1(-self._dt / params.motor_tau_s) / self._dt  # (1 - e^(-dt/tau)) / dt
-        self._escape = make_escape(params.escape)
+        self.targets_dynamics = dyn = scene.target_escape
+        self._escape = make_escape(dyn.escape_rule)
+        self._escape_force = dyn.force_mps2
+        self._axis_limit = dyn.limit == "axis"
+        self._sensing_m = dyn.sensing_radius_m
         self._escape_every = max(1, round(params.escape_period_s * params.substep_hz))
         (x0, x1), (y0, y1) = scene.arena_x_m, scene.arena_y_m
         self._arena_centre = np.array([(x0 + x1) / 2.0, (y0 + y1) / 2.0])
@@ -631,14 +639,19 @@ class Plant:
                 self._update_escape(pos, vel)
             tv = vel[n:]
             m = p.target_mass_kg
-            ft = m * (p.target_accel_mps2 * self._target_dir - p.target_drag_per_s * tv)
+            ft = m * (self._escape_force * self._target_dir - p.target_drag_per_s * tv)
             v_pred = tv + ft / m * dt
-            speed = np.hypot(v_pred[:, 0], v_pred[:, 1])
             vmax = self.scene.target_max_speed_mps
-            capped = speed > vmax
-            if capped.any():
-                scale = np.where(speed > 0.0, vmax / np.maximum(speed, 1e-12), 0.0)[:, None]
-                ft = np.where(capped[:, None], m * (v_pred * scale - tv) / dt, ft)
+            if self._axis_limit:
+                v_cap = np.clip(v_pred, -vmax, vmax)
+                if (v_cap != v_pred).any():
+                    ft = m * (v_cap - tv) / dt
+            else:
+                speed = np.hypot(v_pred[:, 0], v_pred[:, 1])
+                capped = speed > vmax
+                if capped.any():
+                    scale = np.where(speed > 0.0, vmax / np.maximum(speed, 1e-12), 0.0)[:, None]
+                    ft = np.where(capped[:, None], m * (v_pred * scale - tv) / dt, ft)
             self._force[n:] = ft
         self._force_native[self._native] = self._force
         self._force_buf.clear()
@@ -657,8 +670,8 @@ class Plant:
         if n <= ESCAPE_MAX_ROBOTS:  # exactly the env's call: every target against every robot
             direction = self._escape(
                 tp[None], vel[n:][None], rp[None], (self._obs_pos - c)[None], self._escape_half
-            )
-            self._target_dir[:] = direction[0]
+            )[0]
+            self._target_dir[:] = self._sensed(direction, tp, rp)
             return
         # Large fleets: each target as its own batch entry against its ESCAPE_MAX_ROBOTS nearest robots (the
         # Voronoi rules' cost and lookup tables grow steeply with the robot count; far robots rarely bound
@@ -668,7 +681,15 @@ class Plant:
         near = rp[nearest[:, :ESCAPE_MAX_ROBOTS]]  # (K, M, 2)
         obstacles = np.broadcast_to((self._obs_pos - c)[None], (k, *self._obs_pos.shape))
         direction = self._escape(tp[:, None], vel[n:][:, None], near, obstacles, self._escape_half)
-        self._target_dir[:] = direction[:, 0]
+        self._target_dir[:] = self._sensed(direction[:, 0], tp, rp)
+
+    def _sensed(self, direction: np.ndarray, tp: np.ndarray, rp: np.ndarray) -> np.ndarray:
+        """The escape directions (K, 2), zeroed for targets with no robot within the preset's sensing radius."""
+        if self._sensing_m <= 0.0 or rp.shape[0] == 0:
+            return direction
+        d = tp[:, None, :] - rp[None, :, :]
+        near = np.hypot(d[..., 0], d[..., 1]).min(axis=1) <= self._sensing_m
+        return direction * near[:, None]
 
     def set_targets_active(self, active: bool) -> None:
         """Let the targets flee (True) or stop pushing them (False: they coast to rest under drag)."""

@@ -25,6 +25,7 @@ event: the loop exits within one wait, the session closes, exit code 0.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ from onboard import keys, protocol
 from onboard.clock import Clock, clock_from_env
 from onboard.config import FleetConfig, MissionConfig, check_compatible, load_fleet, load_mission
 from onboard.errors import ConfigError, ProtocolError
+from onboard.targets import parse_targets
 from onboard.zsession import ZenohSession, load_config
 from sim.plant import (
     MocapEmulator,
@@ -91,6 +93,7 @@ class NodeOptions:
     positions_path: Path | None = None  # YAML/JSON {id: [x, y]} of explicit start positions
     node_id: str = "sim"
     plant: PlantParams = field(default_factory=PlantParams)
+    target_escape: str | None = None  # escape preset (onboard.targets) instead of the mission's
 
     def __post_init__(self) -> None:
         if self.targets not in TARGET_MODES:
@@ -135,6 +138,12 @@ class PlantNode:
         self.options = options
         self.fleet = fleet or load_fleet(options.fleet_path)
         self.mission = mission or load_mission(options.mission_path)
+        if options.target_escape is not None:
+            try:
+                parse_targets(options.target_escape)
+            except ValueError as exc:
+                raise ConfigError(f"--target-escape: {exc}") from None
+            self.mission = dataclasses.replace(self.mission, target_escape=options.target_escape)
         check_compatible(self.fleet, self.mission)
         self.clock = clock or clock_from_env(options.time_scale, options.epoch_ns)
         self.zenoh_path = options.zenoh_path or self.fleet.zenoh.plant

@@ -31,7 +31,8 @@ ASSIGNER_MAX_TABLE_ROWS = 200_000
 REWARD_CLIP_MAX = 10.0
 COLLISION_PENALTY = -2.0  # eq. (6), first branch
 
-Criterion = Literal["paper", "strict"]
+Criterion = Literal["paper", "paper_all_pairs", "strict"]
+CRITERIA = ("paper", "paper_all_pairs", "strict")
 
 
 # --- Assignment (paper II-1 and III-C, two-phase) -----------------------------------------------------------
@@ -312,10 +313,10 @@ def reward_terms(
 def _success_kb(g: _Geometry, criterion: Criterion, rho: float, d_thred: float, b_min: int) -> np.ndarray:
     """(K, B) bool; see `success_per_target`. The pairwise checks run only on the episodes whose radius test
     passes for some target: the same answer, and cheap while most episodes are far from success."""
-    if criterion not in ("paper", "strict"):
-        raise ValueError(f"unknown success criterion {criterion!r} (expected 'paper' or 'strict')")
+    if criterion not in CRITERIA:
+        raise ValueError(f"unknown success criterion {criterion!r} (expected one of {', '.join(CRITERIA)})")
     member, n_k = g.member, g.n_k  # (N, K, B), (K, B)
-    if criterion == "paper":
+    if criterion != "strict":
         radius_ok = np.all((g.rt < d_thred + rho) | ~member, axis=0)
     else:
         radius_ok = np.all((np.abs(g.rt - rho) <= d_thred) | ~member, axis=0)
@@ -334,7 +335,7 @@ def _success_kb(g: _Geometry, criterion: Criterion, rho: float, d_thred: float, 
     not_self = ~np.eye(g.n, dtype=bool)[:, :, None, None]
     pair = member[:, None, :, :] & member[None, :, :, :] & not_self  # (N, N, K, B') ordered member pairs
 
-    if criterion == "paper":
+    if criterion == "paper_all_pairs":
         pair_ok = np.all((rr[:, :, None, :] < (d_thred + d_k)[None, None]) | ~pair, axis=(0, 1))
         ok[:, cols] &= pair_ok
         return ok
@@ -347,10 +348,13 @@ def _success_kb(g: _Geometry, criterion: Criterion, rho: float, d_thred: float, 
     step = np.where(step < 0.0, step + 2.0 * np.pi, step)
     step = np.where(pair, step, np.inf)
     succ_step = step.min(axis=1)  # (N, K, B') the angular gap after member i (inf for a lone member)
+    succ_dist = np.where(step == succ_step[:, None], rr[:, :, None, :], np.inf).min(axis=1)  # (N, K, B')
+    if criterion == "paper":  # every cyclic neighbour pair within D_thred + d (strict <)
+        ok[:, cols] &= np.all((succ_dist < (d_thred + d_k)[None]) | ~member, axis=0)
+        return ok
     # Strictly inside the hull <=> no closed half-plane through the target holds all members <=> every
     # angular gap < pi.
     inside = np.all((succ_step < np.pi) | ~member, axis=0)
-    succ_dist = np.where(step == succ_step[:, None], rr[:, :, None, :], np.inf).min(axis=1)  # (N, K, B')
     spacing_ok = np.all((np.abs(succ_dist - d_k[None]) <= d_thred) | ~member, axis=0)
     ok[:, cols] &= inside & spacing_ok
     return ok
@@ -367,10 +371,14 @@ def success_per_target(
 ) -> np.ndarray:
     """Whether each target is encircled by its group: (B, K) bool. Positions (B, N|K, 2) [m], groups (B, N).
 
-    `paper` (IV-A as printed): every member within D_thred + rho of target k and every pair of members
-    within D_thred + d of each other (strict <), d = 2 rho sin(pi / |G_k|). It accepts robots bunched on one
-    side of the target. "Every pair" is the literal reading: 4 robots exactly on the rho circle fail it (the
-    diagonal 2 rho exceeds d + D_thred).
+    `paper` (IV-A): every member within D_thred + rho of target k and, with the members sorted by angle
+    around the target, every cyclic neighbour pair within D_thred + d of each other (strict <),
+    d = 2 rho sin(pi / |G_k|). It accepts robots bunched on one side of the target. IV-A writes the pair
+    test for "i, j in G_k"; d is the spacing of adjacent robots (Definition 1), and the paper's MECA-NODRL,
+    which places groups evenly on the circle, passes 36.3% at N=8 K=2 (groups of four), so the pairs are
+    read as neighbours. For groups of three every pair is a neighbour pair and the readings agree.
+    `paper_all_pairs`: the literal reading, every pair of members within D_thred + d; 4 robots exactly on
+    the rho circle fail it (the diagonal 2 rho exceeds d + D_thred).
     `strict`: the target strictly inside the convex hull of its group, every |dist - rho| <= D_thred and,
     with members sorted by angle around the target, every cyclic neighbour spacing |gap - d| <= D_thred.
     Both require a group of at least b_min robots (Definition 1: n >= B); an empty group never succeeds.

@@ -1,10 +1,12 @@
 """The vectorized MECA training env: B episodes of MPE physics, fleeing targets, paper reward, auto-reset.
 
 One `step` (paper IV-A, DESIGN section 5), for every episode at once:
- 1. forces: each robot's discrete action (MPE, sensitivity 5.0); each target's escape direction times the same
-    force, the direction computed from the state before the step (as MPE's scripted agents);
+ 1. forces: each robot's discrete action (MPE, sensitivity 5.0); each target's escape direction times its
+    preset's force (onboard.targets), the direction computed from the state before the step (as MPE's
+    scripted agents), zero while no robot is within the preset's sensing radius;
  2. MPE physics for robots, targets and obstacles (sim/physics.py); robots capped at 1 m/s, targets at their
-    episode's max speed (0: they never move), obstacles immovable; then targets are clamped to their box;
+    episode's max speed by the preset's limit (norm or per axis; 0: they never move), obstacles immovable;
+    then targets are clamped to their box;
  3. dynamic assignment on the new state (recomputed every step), the paper's reward eq. (4)-(6), both success
     criteria and contacts (sim/task.py);
  4. an episode ends on success of the configured criterion (`terminated`) or at t_max steps (`truncated`);
@@ -22,7 +24,6 @@ import numpy as np
 
 from onboard.observation import build_observations
 from onboard.spec import (
-    ACCEL_MPS2,
     B_MIN,
     DT_S,
     N_ACTIONS,
@@ -34,6 +35,7 @@ from onboard.spec import (
     TARGET_BOX_SIDE_M,
     TARGET_RADIUS_M,
 )
+from onboard.targets import DEFAULT_TARGETS, TargetDynamics, parse_targets
 from sim.escape import confine_to_box, make_escape
 from sim.physics import MpePhysics, action_force
 from sim.task import Assigner, contacts, reward_terms, success
@@ -110,10 +112,12 @@ class VecEnv:
 
     target_speed: the targets' max speed S^a_max [m/s]: a float for all episodes; a list or array with one
     value per env slot (kept across that slot's episodes); or a tuple (lo, hi), drawn uniformly for every new
-    episode. pads: observation slot counts (R, K, L), default (N - 1, K, L). escape: a name in
-    sim.escape.ESCAPE_RULES. success_criterion: "paper" or "strict", the one that ends an episode (both are
-    always reported). The env draws from one numpy Generator seeded with `seed`: the same seed and the same
-    actions give the same episodes.
+    episode. pads: observation slot counts (R, K, L), default (N - 1, K, L). targets: the escape preset
+    (onboard.targets: an alias such as "calibrated" or a name such as "vertex-f2-axis", or a TargetDynamics).
+    success_criterion: "paper" or "strict", the one that ends an episode (both are always reported);
+    paper_pairs: which member pairs the paper criterion tests, "neighbour" (cyclic neighbours around the
+    target, the default) or "all" (sim.task.success_per_target). The env draws from one numpy Generator
+    seeded with `seed`: the same seed and the same actions give the same episodes.
 
     robot_lag_s (not in the paper; 0, the default, is MPE exactly): a float, or one per env slot, the time
     constant [s] of a first-order lag between each step's MPE velocity and the robot's motion, like the
@@ -131,8 +135,9 @@ class VecEnv:
         target_speed: float | Sequence[float] | tuple[float, float] | np.ndarray = 0.0,
         seed: int | None = 0,
         pads: tuple[int, int, int] | None = None,
-        escape: str = "voronoi_vertex",
+        targets: str | TargetDynamics = DEFAULT_TARGETS,
         success_criterion: str = "paper",
+        paper_pairs: str = "neighbour",
         t_max: int = T_MAX_STEPS,
         robot_lag_s: float | Sequence[float] | np.ndarray = 0.0,
     ) -> None:
@@ -142,6 +147,8 @@ class VecEnv:
             raise ValueError(
                 f"unknown success criterion {success_criterion!r} (expected 'paper' or 'strict')"
             )
+        if paper_pairs not in ("neighbour", "all"):
+            raise ValueError(f"unknown paper_pairs {paper_pairs!r} (expected 'neighbour' or 'all')")
         if t_max < 1:
             raise ValueError(f"t_max must be >= 1 step, got {t_max}")
         lag = np.broadcast_to(np.asarray(robot_lag_s, dtype=np.float64), (n_envs,)).copy()
@@ -163,8 +170,13 @@ class VecEnv:
         self.pads = tuple(pads) if pads is not None else (n_robots - 1, n_targets, n_obstacles)
         self.success_criterion = success_criterion
         self.t_max = int(t_max)
-        self.escape_name = escape
-        self._escape = make_escape(escape)
+        self.paper_pairs = paper_pairs
+        self._paper = "paper" if paper_pairs == "neighbour" else "paper_all_pairs"
+        self.targets = parse_targets(targets)
+        self._escape = make_escape(self.targets.escape_rule)
+        self._escape_force = self.targets.force_mps2
+        self._sensing_m = self.targets.sensing_radius_m
+        self._axis_limit = self.targets.limit == "axis"
         self._assigner = Assigner(n_robots, n_targets, B_MIN)
         self._speeds = _SpeedSampler(target_speed, n_envs)
         self._rng = np.random.default_rng(seed)
@@ -182,6 +194,8 @@ class VecEnv:
         self._force = np.zeros((n_envs, e, 2))
         self._max_speed = np.full((n_envs, e), np.inf)
         self._max_speed[:, self._rs] = ROBOT_MAX_SPEED_MPS
+        # Per-axis cap of the `axis` limit (targets only); None with the norm limit.
+        self._max_axis_speed = np.full((n_envs, e), np.inf) if self._axis_limit else None
         self._target_max_speed = np.zeros(n_envs)
         self._t = np.zeros(n_envs, dtype=np.int64)
         self._ep_return = np.zeros(n_envs)
@@ -214,6 +228,13 @@ class VecEnv:
             self._lag_decay = np.zeros(self.n_envs)
             self._lag_shortfall = np.zeros(self.n_envs)
             self._lagged = False
+        if "targets" not in state:  # pickled before the target presets: the dynamics and success test it had
+            self.targets = parse_targets("mpe-f5")
+            self._escape_force = self.targets.force_mps2
+            self._sensing_m = 0.0
+            self._axis_limit = False
+            self._max_axis_speed = None
+            self.paper_pairs, self._paper = "all", "paper_all_pairs"
         self._world = self._views()
 
     # --- views ---------------------------------------------------------------------------------------------
@@ -274,7 +295,10 @@ class VecEnv:
         self._vel[idx] = 0.0
         speed = self._speeds.sample(self._rng, idx)
         self._target_max_speed[idx] = speed
-        self._max_speed[idx, self._ts] = speed[:, None]
+        if self._axis_limit:
+            self._max_axis_speed[idx, self._ts] = speed[:, None]
+        else:
+            self._max_speed[idx, self._ts] = speed[:, None]
         self._t[idx] = 0
         self._ep_return[idx] = 0.0
         self._ep_collision[idx] = False
@@ -333,10 +357,16 @@ class VecEnv:
         direction = self._escape(
             w.target_pos, w.target_vel, w.robot_pos, w.obstacle_pos, TARGET_CENTRE_HALF_M
         )
-        self._force[:, self._ts] = direction * ACCEL_MPS2
+        if self._sensing_m > 0.0:  # a target flees only while a robot is within its sensing radius
+            d = w.target_pos[:, :, None, :] - w.robot_pos[:, None, :, :]
+            near = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]).min(axis=-1) <= self._sensing_m**2
+            direction = direction * near[..., None]
+        self._force[:, self._ts] = direction * self._escape_force
 
         # 2. Physics, then the targets' box.
-        pos, vel = self._physics.step(self._pos, self._vel, self._force, self._max_speed)
+        pos, vel = self._physics.step(
+            self._pos, self._vel, self._force, self._max_speed, self._max_axis_speed
+        )
         if self._lagged:
             # The base tracks the step's MPE velocity (its setpoint) through a first-order lag (sim.plant's
             # motor model): exact integration over the step from the velocity it had.
@@ -357,7 +387,7 @@ class VecEnv:
         groups = self._assigner(rp, tp)
         self._groups[...] = groups
         terms = reward_terms(rp, tp, op, groups)
-        ok_paper = success(rp, tp, groups, "paper")
+        ok_paper = success(rp, tp, groups, self._paper)
         ok_strict = success(rp, tp, groups, "strict")
         touch = contacts(rp, tp, op)
 

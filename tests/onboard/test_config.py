@@ -277,6 +277,11 @@ _MISSION_ERRORS = [
      "targets: expected a non-empty list, got 't1'"),
     ("model: models/meca_rg.onnx", "model:", "model: expected a file path, got None"),
     ("model: models/meca_rg.onnx\n", "", "model: missing required key"),
+    ("target_escape: calibrated", "target_escape: teleport",
+     "target_escape: unknown target preset 'teleport': expected mpe-f5, calibrated or "
+     "<rule>-f<force>-<norm|axis>[-s<radius>], e.g. vertex-f2-axis"),
+    ("target_escape: calibrated", "target_escape: vertex-f60-axis",
+     "target_escape: target preset 'vertex-f60-axis': escape force must be in (0, 50] m/s^2, got 60"),
     ("rho_m: 0.2", "rho_m: !!python/object/apply:os.system ['echo hacked']",
      "line {line}, column 8: YAML error: could not determine a constructor for the tag "
      "'tag:yaml.org,2002:python/object/apply:os.system'"),
@@ -401,7 +406,15 @@ def test_config_module_imports_only_stdlib_and_yaml():
         elif isinstance(node, ast.ImportFrom):
             imported.add(node.module or "")
     outside = {m for m in imported if m.split(".")[0] not in sys.stdlib_module_names}
-    assert outside == {"yaml", "onboard.errors"}
+    assert outside == {"yaml", "onboard.errors", "onboard.targets"}
+
+
+def test_the_target_presets_module_imports_only_stdlib_at_the_top():
+    tree = ast.parse((ROOT / "onboard" / "targets.py").read_text(encoding="utf-8"))
+    top = {n.module for n in tree.body if isinstance(n, ast.ImportFrom)} | {
+        a.name for n in tree.body if isinstance(n, ast.Import) for a in n.names
+    }
+    assert {m for m in top if m.split(".")[0] not in sys.stdlib_module_names} == set()
 
 
 # --- Zenoh configs ------------------------------------------------------------------------------------------

@@ -77,7 +77,7 @@ def test_target_surrounded_on_three_sides_heads_for_the_open_side(rule):
 
 
 def test_escaping_target_moves_out_through_the_gap():
-    env = VecEnv(1, 6, 1, 0, target_speed=0.5, seed=0, escape="voronoi_vertex")
+    env = VecEnv(1, 6, 1, 0, target_speed=0.5, seed=0, targets="vertex-f5-norm")
     env.reset()
     w = env.world
     w.robot_pos[0] = [[-0.3, 0.0], [-0.3, 0.2], [0.0, 0.3], [0.2, 0.3], [0.0, -0.3], [0.2, -0.3]]
@@ -127,7 +127,7 @@ def test_confine_to_box_clamps_and_stops_outward_motion_only():
 
 
 def test_fast_targets_never_leave_their_box():
-    env = VecEnv(32, 6, 2, 2, target_speed=1.0, seed=1, escape="flee_nearest", t_max=200)
+    env = VecEnv(32, 6, 2, 2, target_speed=1.0, seed=1, targets="flee-f5-norm", t_max=200)
     env.reset()
     rng = np.random.default_rng(0)
     at_wall = 0

@@ -56,10 +56,12 @@ def test_baseline_beats_random_on_static_targets():
 
 
 def test_expert_with_a_shorter_robot_horizon_encircles_more_fleeing_targets():
-    # The DAgger stage switch expert_robot_horizon_s (`meca eval --policy expert
-    # --expert-robot-horizon-s 0.1 --speeds 0.8 --episodes 500 --seeds 5`: 76.2% against 46.5% with 0.2 s).
-    default = evaluate("expert", 6, 2, 2, 0.8, episodes=200, seeds=1)
-    short = evaluate("expert", 6, 2, 2, 0.8, episodes=200, seeds=1, expert_robot_horizon_s=0.1)
+    # The DAgger stage switch expert_robot_horizon_s, on the mpe-f5 targets (2 m/s top speed) where the
+    # horizon matters most (docs/results.md has the figures).
+    default = evaluate("expert", 6, 2, 2, 0.8, episodes=200, seeds=1, targets="mpe-f5")
+    short = evaluate(
+        "expert", 6, 2, 2, 0.8, episodes=200, seeds=1, expert_robot_horizon_s=0.1, targets="mpe-f5"
+    )
     assert short.success_rate > default.success_rate + 0.15
 
 
@@ -79,3 +81,40 @@ def test_render_writes_a_picture_that_shows_something(tmp_path, policy):
     img = imread(png)
     assert img.shape[0] >= 400 and img.shape[1] >= 400
     assert img[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_eval_refuses_an_unknown_preset_or_a_bad_parameter_in_one_line():
+    for preset, names in (("teleport", "teleport"), ("vertex-f80-axis", "escape force")):
+        out = _meca(
+            "eval",
+            "--policy",
+            "nodrl",
+            "--speeds",
+            "0",
+            "--episodes",
+            "2",
+            "--seeds",
+            "1",
+            "--targets",
+            preset,
+        )
+        assert out.returncode == 2, out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1 and names in out.stderr
+
+
+def test_eval_warns_when_a_model_was_trained_on_another_preset():
+    model = "deploy/models/meca_rg_ppo.onnx"  # exported before the presets: trained on mpe-f5's dynamics
+    args = ("eval", "--policy", model, "--speeds", "0", "--episodes", "4", "--seeds", "1", "--json")
+    other = _meca(*args, "--targets", "calibrated")
+    assert other.returncode == 0, other.stderr
+    assert "warning" in other.stderr and "vertex-f5-norm" in other.stderr
+    same = _meca(*args, "--targets", "mpe-f5")
+    assert same.returncode == 0 and "warning" not in same.stderr
+    assert json.loads(same.stdout)["results"][0]["targets"] == "vertex-f5-norm"
+
+
+def test_a_preset_changes_what_the_baseline_scores_and_is_recorded():
+    slow = evaluate("nodrl", 6, 2, 2, 0.8, episodes=150, seeds=1, targets="vertex-f1.5-norm")
+    fast = evaluate("nodrl", 6, 2, 2, 0.8, episodes=150, seeds=1, targets="mpe-f5")
+    assert slow.targets == "vertex-f1.5-norm" and fast.targets == "vertex-f5-norm"
+    assert slow.success_rate > fast.success_rate + 0.1  # 0.6 m/s targets are easier to catch than 0.8 m/s

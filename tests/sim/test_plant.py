@@ -125,13 +125,41 @@ def test_unknown_robot_and_bad_setpoint_are_rejected():
 # --- Targets --------------------------------------------------------------------------------------------------
 
 
-def chase_scene(speed: float = 0.4) -> tuple[Scene, dict]:
+def chase_scene(speed: float = 0.4, escape: str = "vertex-f5-norm") -> tuple[Scene, dict]:
     sc = Scene(
         robots=(RobotSpec("r1", "r1"),),
         targets=(TargetSpec("t1", "t1"),),
         target_max_speed_mps=speed,
+        target_escape=escape,
     )
     return sc, {"r1": (-0.4, 0.0), "t1": (0.0, 0.0)}
+
+
+def test_an_axis_limited_target_flees_diagonally_at_the_cap_on_each_axis():
+    # The vertex of its cell farthest from a robot at (-0.4, 0) is a box corner: diagonal flight, each
+    # velocity component capped at 0.4 m/s (sqrt(2) 0.4 in norm), as the env's `axis` limit.
+    sc, start = chase_scene(0.4, "vertex-f5-axis")
+    plant = Plant(sc, positions=start)
+    drive(plant, "r1", (0.3, 0.0), 1.0)
+    _, vel = plant.state()
+    assert np.abs(vel[1]).max() == pytest.approx(0.4, rel=0.01)
+    assert np.linalg.norm(vel[1]) > 0.45
+
+
+def test_a_target_with_a_sensing_radius_waits_until_a_robot_comes_near():
+    sc, start = chase_scene(0.4, "vertex-f5-norm-s0.2")
+    plant = Plant(sc, positions=start)
+    drive(plant, "r1", (0.0, 0.0), 0.5)  # the robot 0.4 m away, outside 0.2 m: the target stays
+    pos, vel = plant.state()
+    assert np.linalg.norm(vel[1]) < 1e-6 and np.allclose(pos[1], start["t1"])
+    drive(plant, "r1", (0.5, 0.0), 1.2)  # it comes within 0.2 m at about 0.9 s: the target flees
+    pos, vel = plant.state()
+    assert np.linalg.norm(vel[1]) > 0.2 and np.dot(vel[1], pos[1] - pos[0]) > 0.0
+
+
+def test_a_bad_escape_preset_is_a_config_error_naming_it():
+    with pytest.raises(ConfigError, match="teleport"):
+        chase_scene(0.4, "teleport")
 
 
 def test_targets_flee_from_an_approaching_robot_at_their_speed_cap():

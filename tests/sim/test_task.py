@@ -237,11 +237,46 @@ def test_strict_rejects_an_uneven_ring_that_paper_accepts():
     assert not success(*args, criterion="strict")[0]
 
 
-def test_paper_criterion_fails_a_perfect_square_on_its_diagonal():
-    # The printed condition holds for every pair: the diagonal 2 rho = 0.4 exceeds d(4) + D_thred = 0.333.
+def test_a_perfect_square_passes_the_neighbour_reading_and_fails_all_pairs_on_its_diagonal():
+    # Cyclic neighbours of a square are d(4) = 0.283 m apart (< d + D_thred); the literal every-pair reading
+    # also tests the diagonal 2 rho = 0.4, which exceeds d(4) + D_thred = 0.333.
     args = one_target(ring((0, 0), 4), n_other=4)
-    assert not success(*args, criterion="paper")[0]
+    assert success(*args, criterion="paper")[0]
+    assert not success(*args, criterion="paper_all_pairs")[0]
     assert success(*args, criterion="strict")[0]
+
+
+@pytest.mark.parametrize("n", [3, 4, 5, 6])
+def test_even_rings_of_every_size_pass_paper_and_strict(n):
+    args = one_target(ring((0, 0), n, phase=0.3), n_other=3)
+    for criterion in ("paper", "strict"):
+        assert success(*args, criterion=criterion)[0], criterion
+    # Every pair agrees with the neighbour pairs only for a triangle.
+    assert bool(success(*args, criterion="paper_all_pairs")[0]) == (n == 3)
+
+
+@pytest.mark.parametrize("n", [3, 4, 5, 6])
+def test_a_ring_with_one_member_missing_fails_the_neighbour_test(n):
+    # n + 1 evenly spaced slots with one left empty: the two members beside the gap are two spacings of
+    # d(n + 1) apart, and d is the n-ring's, so the pair across the gap is too far (n = 3: 0.4 m vs 0.396).
+    slots = ring((0, 0), n + 1)[1:]
+    args = one_target(slots, n_other=3)
+    assert not success(*args, criterion="paper")[0]
+    assert not success(*args, criterion="strict")[0]
+
+
+@pytest.mark.parametrize("n", [4, 5, 6])
+def test_a_bunched_group_of_four_or_more_passes_the_neighbour_reading_only(n):
+    # Members 0.6 d apart on an arc of the rho circle: neighbours close, but the target is outside their hull.
+    step = 2 * np.arcsin(0.3 * np.sin(np.pi / n))  # chord 0.6 d(n) on the rho circle
+    a = step * np.arange(n)
+    bunched = RHO_M * np.stack([np.cos(a), np.sin(a)], axis=-1)
+    args = one_target(bunched, n_other=3)
+    # The wrap-around pair (last to first) closes the cycle: its chord must also be within d + D_thred.
+    wrap = np.linalg.norm(bunched[-1] - bunched[0])
+    d = 2 * RHO_M * np.sin(np.pi / n)
+    assert bool(success(*args, criterion="paper")[0]) == (wrap < d + 0.05)
+    assert not success(*args, criterion="strict")[0]
 
 
 def test_groups_smaller_than_b_min_never_succeed():
@@ -249,7 +284,10 @@ def test_groups_smaller_than_b_min_never_succeed():
     robots = np.concatenate([ring(targets[0], 2), ring(targets[1], 4)])
     groups = np.array([[0, 0, 1, 1, 1, 1]])
     np.testing.assert_array_equal(
-        success_per_target(robots[None], targets[None], groups, "paper"), [[False, False]]
+        success_per_target(robots[None], targets[None], groups, "paper"), [[False, True]]
+    )
+    np.testing.assert_array_equal(
+        success_per_target(robots[None], targets[None], groups, "paper_all_pairs"), [[False, False]]
     )
 
 
@@ -291,14 +329,17 @@ def reference_success(robots, targets, groups, criterion):
         n = len(members)
         d = 2 * RHO_M * np.sin(np.pi / n)
         dist = np.linalg.norm(members - t, axis=1)
-        if criterion == "paper":
+        if criterion == "paper_all_pairs":
             pairs = [np.linalg.norm(members[i] - members[j]) for i in range(n) for j in range(n) if i != j]
             out.append(bool((dist < 0.05 + RHO_M).all() and (np.array(pairs) < 0.05 + d).all()))
             continue
-        hull = ConvexHull(members)
-        inside = bool((hull.equations[:, :2] @ t + hull.equations[:, 2] < 0).all())
         ordered = members[np.argsort(np.arctan2(*(members - t).T[::-1]))]
         gaps = np.linalg.norm(ordered - np.roll(ordered, -1, axis=0), axis=1)
+        if criterion == "paper":
+            out.append(bool((dist < 0.05 + RHO_M).all() and (gaps < 0.05 + d).all()))
+            continue
+        hull = ConvexHull(members)
+        inside = bool((hull.equations[:, :2] @ t + hull.equations[:, 2] < 0).all())
         out.append(inside and bool((np.abs(dist - RHO_M) <= 0.05).all() and (np.abs(gaps - d) <= 0.05).all()))
     return out
 
@@ -315,7 +356,7 @@ def test_success_criteria_match_a_written_out_reference(n_robots):
     robots = robots + rng.normal(0.0, 0.025, robots.shape)
     robots[::4, :3] = targets[::4, :1] + ring((0, 0), 12)[[11, 0, 1]]  # some bunched groups
     groups = Assigner(n_robots, 2)(robots, targets)
-    for criterion in ("paper", "strict"):
+    for criterion in ("paper", "paper_all_pairs", "strict"):
         ours = success_per_target(robots, targets, groups, criterion)
         ref = np.array([reference_success(robots[e], targets[e], groups[e], criterion) for e in range(b)])
         assert 0 < ref.sum() < ref.size

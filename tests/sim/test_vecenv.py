@@ -258,3 +258,86 @@ def test_an_env_pickled_before_robot_lag_existed_resumes_with_the_mpe_dynamics()
     obs_new, r_new, _, _ = env.step(a)
     np.testing.assert_array_equal(r_old, r_new)
     np.testing.assert_array_equal(old.world.robot_pos, env.world.robot_pos)
+
+
+def test_an_env_pickled_before_the_target_presets_resumes_with_mpe_f5_and_all_pairs():
+    env = VecEnv(2, 6, 2, 2, target_speed=0.4, seed=3, targets="mpe-f5", paper_pairs="all")
+    env.reset()
+    state = pickle.loads(pickle.dumps(env.__getstate__()))
+    for key in (
+        "targets",
+        "_escape_force",
+        "_sensing_m",
+        "_axis_limit",
+        "_max_axis_speed",
+        "paper_pairs",
+        "_paper",
+    ):
+        del state[key]
+    old = VecEnv.__new__(VecEnv)
+    old.__setstate__(state)
+    a = np.random.default_rng(0).integers(0, 5, size=(2, 6))
+    _, r_old, _, _ = old.step(a)
+    _, r_new, _, _ = env.step(a)
+    np.testing.assert_array_equal(r_old, r_new)
+    np.testing.assert_array_equal(old.world.target_pos, env.world.target_pos)
+    assert old.targets.name == "vertex-f5-norm" and old.paper_pairs == "all"
+
+
+def _flee(preset: str, speed: float = 0.4, steps: int = 20) -> VecEnv:
+    """One target at the origin, the robots gathered on its -x side far enough not to touch it."""
+    env = VecEnv(1, 6, 1, 0, target_speed=speed, seed=0, targets=preset, t_max=200)
+    env.reset()
+    w = env.world
+    w.robot_pos[0] = [[-0.6, -0.1], [-0.6, 0.0], [-0.6, 0.1], [-0.7, -0.1], [-0.7, 0.0], [-0.7, 0.1]]
+    w.robot_vel[0] = 0.0
+    w.target_pos[0] = [[0.0, 0.0]]
+    w.target_vel[0] = 0.0
+    for _ in range(steps):
+        env.step(np.zeros((1, 6), dtype=np.int64))
+    return env
+
+
+def test_the_axis_limit_caps_each_component_and_the_norm_limit_the_speed():
+    axis = _flee("vertex-f5-axis")
+    assert np.abs(axis.world.target_vel).max() <= 0.4 + 1e-12
+    norm = _flee("vertex-f5-norm")
+    assert np.linalg.norm(norm.world.target_vel[0, 0]) <= 0.4 + 1e-12
+    # A diagonal escape (towards a box corner) is faster with the axis limit.
+    assert np.linalg.norm(axis.world.target_vel[0, 0]) > 0.45
+
+
+def test_a_weak_force_sets_the_targets_own_top_speed_below_the_cap():
+    env = _flee("vertex-f1-norm", speed=1.2, steps=30)  # 0.4 F = 0.4 m/s under MPE damping
+    assert np.linalg.norm(env.world.target_vel[0, 0]) == pytest.approx(0.4, abs=0.01)
+
+
+def test_a_target_outside_its_sensing_radius_does_not_flee():
+    still = _flee("vertex-f5-norm-s0.5", steps=5)  # nearest robot 0.6 m away
+    np.testing.assert_allclose(still.world.target_pos[0, 0], [0.0, 0.0], atol=1e-9)
+    fled = _flee("vertex-f5-norm-s0.7", steps=5)
+    assert np.linalg.norm(fled.world.target_pos[0, 0]) > 0.05
+
+
+def test_an_unknown_preset_or_pair_reading_is_refused():
+    with pytest.raises(ValueError, match="teleport"):
+        VecEnv(1, 6, 2, 2, targets="teleport")
+    with pytest.raises(ValueError, match="paper_pairs"):
+        VecEnv(1, 6, 2, 2, paper_pairs="some")
+
+
+def test_the_paper_pairs_switch_decides_whether_a_square_ring_ends_the_episode():
+    ends = {}
+    for pairs in ("neighbour", "all"):
+        env = VecEnv(1, 8, 2, 0, target_speed=0.0, seed=0, paper_pairs=pairs)
+        env.reset()
+        w = env.world
+        w.target_pos[0] = [[-0.6, 0.0], [0.6, 0.0]]
+        angles = np.pi / 2 * np.arange(4) + 0.3
+        ring = RHO_M * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+        w.robot_pos[0] = np.concatenate([w.target_pos[0, 0] + ring, w.target_pos[0, 1] + ring])
+        w.robot_vel[0] = 0.0
+        _, _, done, info = env.step(np.zeros((1, 8), dtype=np.int64))
+        ends[pairs] = bool(done[0])
+        assert info["success_strict"][0]
+    assert ends == {"neighbour": True, "all": False}
