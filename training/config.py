@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -13,6 +14,21 @@ from pathlib import Path
 import yaml
 
 from onboard.errors import ConfigError
+from onboard.spec import B_MIN
+from onboard.targets import DEFAULT_TARGETS, parse_targets
+
+_TEAM = re.compile(r"^N(\d+)K(\d+)L(\d+)$")
+
+
+def parse_team(text: str) -> tuple[int, int, int]:
+    """A team size from its name, "N6K2L4" -> (6, 2, 4); ValueError naming it unless each target gets B_MIN."""
+    m = _TEAM.match(text)
+    if m is None:
+        raise ValueError(f"team {text!r}: expected N<robots>K<targets>L<obstacles>, e.g. N6K2L2")
+    n, k, l = (int(x) for x in m.groups())
+    if k < 1 or n < B_MIN * k or n > 16 or l > 12:
+        raise ValueError(f"team {text!r}: needs 1 <= K, {B_MIN} K <= N <= 16 and L <= 12")
+    return n, k, l
 
 
 @dataclass(frozen=True)
@@ -88,6 +104,17 @@ class TrainConfig:
     n_robots: int = 6
     n_targets: int = 2
     n_obstacles: int = 2
+    # the targets' escape preset of every env (onboard.targets; stamped into the exported model's metadata)
+    targets: str = DEFAULT_TARGETS
+    paper_pairs: str = "neighbour"  # the paper criterion's member pairs, neighbour | all (sim.task)
+    # DAgger iterations split their env slots across these team sizes ("N6K2L4": 6 robots, 2 targets, 4
+    # obstacles), so that one actor learns every team of paper Table II; () means only the one team above.
+    # PPO updates always run on the team above (the centralized critic reads a fixed number of robots).
+    teams: tuple[str, ...] = ()
+    # warm start: a checkpoint (path relative to the folder `meca train` runs in) whose actor, movement model
+    # included, replaces the fresh one before the first stage (the paper's curriculum by model reload, IV-C);
+    # the critic and the optimizers start fresh. "": random initialisation.
+    init_actor: str = ""
     arch: str = "rg"  # rg | hrg | gat (paper IV-C ablations)
     hidden: int = 128  # embedding width (paper IV-B: 128)
     use_entity_velocity: bool = False  # paper's encoders see positions only
@@ -120,11 +147,28 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.arch not in ("rg", "hrg", "gat"):
             raise ValueError(f"arch must be rg, hrg or gat, got {self.arch!r}")
+        # stored by canonical name, so a run keeps its dynamics if an alias is redefined later
+        object.__setattr__(self, "targets", parse_targets(self.targets).name)  # ValueError names a bad one
+        for team in self.teams:
+            parse_team(team)
+        if self.teams and len(self.teams) > self.n_envs:
+            raise ValueError(
+                f"{len(self.teams)} teams need at least as many env slots, n_envs is {self.n_envs}"
+            )
+        if self.paper_pairs not in ("neighbour", "all"):
+            raise ValueError(f"paper_pairs must be neighbour or all, got {self.paper_pairs!r}")
         if self.reward.mode not in ("paper", "aligned"):
             raise ValueError(f"reward.mode must be paper or aligned, got {self.reward.mode!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @property
+    def team_sizes(self) -> tuple[tuple[int, int, int], ...]:
+        """(N, K, L) of every DAgger team; the configured team alone when `teams` is empty."""
+        if not self.teams:
+            return ((self.n_robots, self.n_targets, self.n_obstacles),)
+        return tuple(parse_team(t) for t in self.teams)
 
     @property
     def sha256(self) -> str:
@@ -193,5 +237,9 @@ def load_train_config(path: str | Path, overrides: dict | None = None) -> TrainC
     return _build(TrainConfig, data, "", str(path))
 
 
+# What a checkpoint saved before a switch existed ran with: a resumed run keeps those dynamics and that test.
+_BEFORE_SWITCH = {"targets": "mpe-f5", "paper_pairs": "all"}
+
+
 def config_from_dict(data: dict) -> TrainConfig:
-    return _build(TrainConfig, data, "", "<checkpoint>")
+    return _build(TrainConfig, {**_BEFORE_SWITCH, **data}, "", "<checkpoint>")

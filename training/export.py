@@ -37,6 +37,7 @@ from onboard.model import (
     file_sha256,
     load_manifest,
 )
+from onboard.targets import canonical_name
 from training.networks import Actor
 
 OPSET = 17
@@ -104,6 +105,14 @@ def example_inputs(
     return obs
 
 
+def _trained_targets(train_config: Mapping[str, Any] | None) -> str:
+    """The canonical escape preset a model was trained on; a config saved before presets existed ran on
+    mpe-f5 (training.config)."""
+    if train_config is None:
+        return "unknown"
+    return canonical_name(train_config.get("targets", "mpe-f5"))
+
+
 def build_metadata(
     actor: Actor, pads: Mapping[str, int], train_config: Mapping[str, Any] | None
 ) -> dict[str, str]:
@@ -118,6 +127,7 @@ def build_metadata(
         movement_model="mu_delta" if cfg.has_movement_model else "none",
         actor_config=json.dumps(cfg.to_dict(), sort_keys=True),
         train_config_sha256=canonical_sha256(train_config) if train_config is not None else "none",
+        target_escape=_trained_targets(train_config),
         software_version=software_version(),
     )
     return meta

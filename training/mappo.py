@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from onboard import spec
+from onboard.errors import ConfigError
 from sim.baseline import NodrlConfig, NodrlPolicy
 from sim.vecenv import VecEnv
 from training.checkpoint import load_checkpoint, save_checkpoint
@@ -139,6 +140,11 @@ class Trainer:
             hidden=cfg.hidden, arch=cfg.arch, use_entity_velocity=cfg.use_entity_velocity
         )
         self.actor = Actor(self.actor_cfg)
+        if cfg.init_actor:
+            init = Path(cfg.init_actor)
+            if not init.is_file():
+                raise ConfigError(f"init_actor: {init}: file not found")
+            self.actor.load_state_dict(load_checkpoint(init)["actor"])
         self.critic = Critic(CriticConfig(n_agents=cfg.n_robots, hidden=cfg.hidden, embed_dim=cfg.hidden))
         self.opt_actor = torch.optim.Adam(self.actor.policy_parameters(), lr=cfg.lr, eps=1e-5)
         self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
@@ -152,7 +158,11 @@ class Trainer:
         self.expert: NodrlPolicy | None = None  # DAgger expert; its per-episode memory lives with the env
         self.dagger_data: dict[str, np.ndarray] | None = None
         # the networks need at least one (possibly masked) slot per entity type
-        self.pads = (max(cfg.n_robots - 1, 1), max(cfg.n_targets, 1), max(cfg.n_obstacles, 1))
+        # Observation pads: the largest team's (every team's observations share one DAgger data set).
+        sizes = cfg.team_sizes if cfg.teams else ((cfg.n_robots, cfg.n_targets, cfg.n_obstacles),)
+        sizes = (*sizes, (cfg.n_robots, cfg.n_targets, cfg.n_obstacles))
+        self.pads = tuple(max(1, max(t[i] - (i == 0) for t in sizes)) for i in range(3))
+        self.teams: list[_TeamEnv] | None = None  # DAgger team envs of the stage (config `teams`)
         self.log_path = self.run_dir / "log.csv"
         self.timers: dict[str, float] = {"env": 0.0, "rollout": 0.0, "ppo": 0.0, "movement": 0.0}
 
@@ -175,6 +185,8 @@ class Trainer:
             target_speed=self.stage_speeds(stage, c.n_envs),
             seed=c.seed * 1000 + stage * 17 + seed_offset,
             pads=self.pads,
+            targets=c.targets,
+            paper_pairs=c.paper_pairs,
             robot_lag_s=self.stage_lags(stage, c.n_envs, c.seed * 1000 + stage * 17 + seed_offset),
         )
 
@@ -211,7 +223,10 @@ class Trainer:
         else:
             action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(-1)
         logp = torch.distributions.Categorical(logits=logits).log_prob(action)
-        value = self.critic(h.reshape(b, n, -1))
+        if n == self.critic.config.n_agents:
+            value = self.critic(h.reshape(b, n, -1))
+        else:  # a DAgger team of another size: no value is needed (the critic reads a fixed team)
+            value = torch.zeros(b, n)
         return action.reshape(b, n), logp.reshape(b, n), value.reshape(b, n)
 
     # --- target movement model (paper III-B-2, trained by supervised MSE) --------------------------------
@@ -270,37 +285,90 @@ class Trainer:
             )
         return self.expert
 
-    def _dagger_iteration(self, stage: int) -> dict:
+    def _team_envs(self, stage: int) -> list[_TeamEnv]:
+        """One env and expert per DAgger team of the config, the stage's env slots split evenly among them."""
         c, d = self.cfg, self.cfg.dagger
-        expert = self._stage_expert(stage)
-        obs = self.env_obs
-        bufs = {k: [] for k in spec.OBS_KEYS}
-        labels = []
-        m_labels, m_masks = [], []
+        teams = c.team_sizes
+        slots = [c.n_envs // len(teams) + (i < c.n_envs % len(teams)) for i in range(len(teams))]
+        horizon = c.stages[stage].expert_robot_horizon_s
+        out = []
+        for i, ((n, k, l), b) in enumerate(zip(teams, slots, strict=True)):
+            seed = c.seed * 1000 + stage * 17 + 101 * (i + 1)
+            env = VecEnv(
+                n_envs=b,
+                n_robots=n,
+                n_targets=k,
+                n_obstacles=l,
+                target_speed=self.stage_speeds(stage, b),
+                seed=seed,
+                pads=self.pads,
+                robot_lag_s=self.stage_lags(stage, b, seed),
+                targets=c.targets,
+                paper_pairs=c.paper_pairs,
+            )
+            expert = NodrlPolicy(
+                n,
+                k,
+                slot_radius=d.expert_slot_radius,
+                dither=d.expert_dither,
+                safety_margin_m=d.expert_safety_margin,
+                **(
+                    dict(time_horizon_s=horizon, time_horizon_target_s=NodrlConfig().time_horizon_s)
+                    if horizon > 0
+                    else {}
+                ),
+            )
+            out.append(_TeamEnv(env, expert, env.reset()))
+        return out
+
+    def _dagger_collect(self, team: _TeamEnv, bufs: dict, labels: list, m_labels: list, m_masks: list):
+        """Run one DAgger iteration's steps on one team's env; append its samples. Returns (successes,
+        episodes, agent-samples)."""
+        d = self.cfg.dagger
+        env, expert, obs = team.env, team.expert, team.obs
         succ, eps = 0, 0
         for _ in range(d.steps_per_iter):
-            a_exp = expert(self.env.world)
-            obs_t = to_torch(obs)
-            a_learn, _, _ = self._act(obs_t, greedy=False)
-            use_exp = self.rng.random((c.n_envs, 1)) < self.state.dagger_beta
+            a_exp = expert(env.world)
+            a_learn, _, _ = self._act(to_torch(obs), greedy=False)
+            use_exp = self.rng.random((env.n_envs, 1)) < self.state.dagger_beta
             actions = np.where(use_exp, a_exp, a_learn.numpy())
             for k in spec.OBS_KEYS:
                 bufs[k].append(obs[k].reshape((-1, *obs[k].shape[2:])).copy())
             labels.append(a_exp.reshape(-1))
-            snap = _Snap(self.env.world.robot_pos.copy(), self.env.world.target_pos.copy())
+            snap = _Snap(env.world.robot_pos.copy(), env.world.target_pos.copy())
             seen = {"targets": obs["targets"].copy(), "targets_mask": obs["targets_mask"].copy()}
-            obs, _, _, done, info = self._env_step(actions)
+            t0 = time.perf_counter()
+            obs, _, done, info = env.step(actions)
+            self.timers["env"] += time.perf_counter() - t0
             if d.train_movement:  # labels as in _rollout: finished episodes' next positions are masked
-                lab, msk = self.movement_targets(
-                    seen, snap, self.env.world.target_pos, (~done).astype(np.float32)
-                )
-                m_labels.append(lab.reshape(-1, c.n_targets, 2))
-                m_masks.append(msk.reshape(-1, c.n_targets))
+                lab, msk = self.movement_targets(seen, snap, env.world.target_pos, (~done).astype(np.float32))
+                m_labels.append(lab.reshape(-1, lab.shape[-2], 2))
+                m_masks.append(msk.reshape(-1, msk.shape[-1]))
             if done.any():
                 expert.reset(done)
                 succ += int(np.sum(info["episode"]["success_paper"]))
                 eps += int(done.sum())
-        self.env_obs = obs
+        team.obs = obs
+        return succ, eps, d.steps_per_iter * env.n_envs * env.n_robots
+
+    def _dagger_iteration(self, stage: int) -> dict:
+        c, d = self.cfg, self.cfg.dagger
+        bufs = {k: [] for k in spec.OBS_KEYS}
+        labels: list = []
+        m_labels: list = []
+        m_masks: list = []
+        if c.teams:
+            if self.teams is None:
+                self.teams = self._team_envs(stage)
+            teams = self.teams
+        else:
+            teams = [_TeamEnv(self.env, self._stage_expert(stage), self.env_obs)]
+        succ, eps, samples = 0, 0, 0
+        for team in teams:
+            s_, e_, n_ = self._dagger_collect(team, bufs, labels, m_labels, m_masks)
+            succ, eps, samples = succ + s_, eps + e_, samples + n_
+        if not c.teams:
+            self.env_obs = teams[0].obs
         new = {k: np.concatenate(v) for k, v in bufs.items()}
         new["label"] = np.concatenate(labels)
         if self.dagger_data is None:
@@ -332,7 +400,8 @@ class Trainer:
             m_mask = torch.from_numpy(np.concatenate(m_masks))
             out["movement_loss"] = self._movement_update(m_obs, m_label, m_mask)
         self.state.dagger_beta *= d.beta_decay
-        self.state.agent_samples += d.steps_per_iter * c.n_envs * c.n_robots
+        self.state.agent_samples += samples
+        out["agent_samples"] = samples
         return out
 
     # --- PPO ---------------------------------------------------------------------------------------------
@@ -347,8 +416,9 @@ class Trainer:
         rewards = np.zeros((T, B, N), np.float32)
         dones = np.zeros((T, B), np.float32)
         boot = np.zeros((T, B, N), np.float32)  # gamma * V(final obs) added to reward on time-outs
-        m_label = np.zeros((T, B, N, c.n_targets, 2), np.float32)
-        m_mask = np.zeros((T, B, N, c.n_targets), np.float32)
+        k_pad = self.pads[1]
+        m_label = np.zeros((T, B, N, k_pad, 2), np.float32)
+        m_mask = np.zeros((T, B, N, k_pad), np.float32)
         stats = {"success": [], "success_strict": [], "return": [], "collision": []}
         expert = self._stage_expert(self.state.stage) if c.stages[self.state.stage].bc_coef > 0 else None
         expert_actions = np.zeros((T, B, N), np.int64) if expert is not None else None
@@ -475,8 +545,8 @@ class Trainer:
                 ent.append(entropy.item())
         # target movement model: its own optimizer on this rollout's (o_i(t), p_k(t+1)) pairs
         m_obs = {k: torch.from_numpy(v.reshape((T * B * N, *v.shape[3:]))) for k, v in ro["obs"].items()}
-        m_label = torch.from_numpy(ro["m_label"].reshape(T * B * N, c.n_targets, 2))
-        m_mask = torch.from_numpy(ro["m_mask"].reshape(T * B * N, c.n_targets))
+        m_label = torch.from_numpy(ro["m_label"].reshape(T * B * N, self.pads[1], 2))
+        m_mask = torch.from_numpy(ro["m_mask"].reshape(T * B * N, self.pads[1]))
         t0 = time.perf_counter()
         m_loss = self._movement_update(m_obs, m_label, m_mask)
         self.timers["movement"] += time.perf_counter() - t0
@@ -491,21 +561,41 @@ class Trainer:
         )
 
     # --- evaluation --------------------------------------------------------------------------------------
+    def stage_greedy_success(self, stage: int) -> tuple[float, float]:
+        """The stage's greedy success (paper, strict; contact rate in last_eval_collision): on the config's
+        team, or averaged over its DAgger teams with eval_episodes split among them."""
+        c = self.cfg
+        teams = c.team_sizes if c.teams else (None,)
+        n = max(1, c.eval_episodes // len(teams))
+        rates, colls = [], []
+        for team in teams:
+            rates.append(
+                self.greedy_success(
+                    self.stage_speeds(stage, n), n, robot_lag_s=self.stage_lags(stage, n, 12345), team=team
+                )
+            )
+            colls.append(self.last_eval_collision)
+        self.last_eval_collision = float(np.mean(colls))
+        return float(np.mean([r[0] for r in rates])), float(np.mean([r[1] for r in rates]))
+
     @torch.no_grad()
     def greedy_success(
-        self, target_speed, episodes: int, seed: int = 12345, robot_lag_s=0.0
+        self, target_speed, episodes: int, seed: int = 12345, robot_lag_s=0.0, team=None
     ) -> tuple[float, float]:
         """Greedy success rates (paper, strict) over `episodes` episodes; target_speed and robot_lag_s: a float
-        or one per slot."""
+        or one per slot; team: (N, K, L), default the config's."""
+        n_r, n_t, n_o = team or (self.cfg.n_robots, self.cfg.n_targets, self.cfg.n_obstacles)
         env = VecEnv(
             robot_lag_s=robot_lag_s,
             n_envs=episodes,
-            n_robots=self.cfg.n_robots,
-            n_targets=self.cfg.n_targets,
-            n_obstacles=self.cfg.n_obstacles,
+            n_robots=n_r,
+            n_targets=n_t,
+            n_obstacles=n_o,
             target_speed=target_speed,
             seed=seed,
             pads=self.pads,
+            targets=self.cfg.targets,
+            paper_pairs=self.cfg.paper_pairs,
         )
         obs = env.reset()
         done_eps, succ, succ_s, coll = 0, 0, 0, 0
@@ -540,6 +630,7 @@ class Trainer:
             torch_rng=self.gen.get_state(),
             np_rng=self.rng.bit_generator.state,
             env=pickle.dumps((self.env, self.env_obs, self.expert)) if self.env is not None else None,
+            teams=pickle.dumps(self.teams) if self.teams is not None else None,
             dagger_data=_npz_bytes(self.dagger_data) if self.dagger_data is not None else None,
             best_actor=self.best_actor,
         )
@@ -577,6 +668,8 @@ class Trainer:
         self.rng.bit_generator.state = ck["np_rng"]
         if ck.get("env") is not None:
             self.env, self.env_obs, self.expert = pickle.loads(ck["env"])
+        if ck.get("teams") is not None:
+            self.teams = pickle.loads(ck["teams"])
         self.best_actor = ck.get("best_actor")
         if ck.get("dagger_data") is not None:
             self.dagger_data = dict(np.load(io.BytesIO(ck["dagger_data"])))
@@ -612,7 +705,7 @@ class Trainer:
                 s.stage_dagger += 1
                 if not self._dagger_ahead():
                     self.dagger_data = None  # keeps checkpoints small once imitation is over
-                n_samples = c.dagger.steps_per_iter * c.n_envs * c.n_robots
+                n_samples = out.pop("agent_samples")
                 row_stats = {"success_rate": out.pop("rollout_success")}
             else:
                 t1 = time.perf_counter()
@@ -649,11 +742,7 @@ class Trainer:
             every = 10 if phase == "ppo" else 1
             last_dagger = phase == "dagger" and s.stage_dagger == stage.dagger_iters
             if c.eval_episodes > 0 and (s.global_update % every == 0 or last_dagger):
-                g, _ = self.greedy_success(
-                    self.stage_speeds(s.stage, c.eval_episodes),
-                    c.eval_episodes,
-                    robot_lag_s=self.stage_lags(s.stage, c.eval_episodes, 12345),
-                )
+                g, _ = self.stage_greedy_success(s.stage)
                 row["greedy_success"] = g
                 row["greedy_collision"] = self.last_eval_collision
                 s.history.append((s.global_update, s.stage, g))
@@ -691,6 +780,16 @@ class Trainer:
         s.dagger_beta = self.cfg.dagger.beta0
         self.env = None
         self.expert = None
+        self.teams = None
+
+
+@dataclass
+class _TeamEnv:
+    """One team size's env slots in a DAgger stage: the env, its expert (per-episode memory) and its obs."""
+
+    env: VecEnv
+    expert: NodrlPolicy
+    obs: dict
 
 
 @dataclass

@@ -11,6 +11,8 @@
 # 7,142,400 agent-samples in all. A fresh run of this file runs the six stages in one go (keeping the DAgger
 # data set across stage 1 -> 2, which the history's stop dropped).
 seed: 1
+targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
+paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
 arch: rg
 hidden: 128
 n_envs: 128

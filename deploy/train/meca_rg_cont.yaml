@@ -6,6 +6,8 @@
 # other change). Ran in session 2 from runs/meca_rg/checkpoint.pt (the run of meca_rg_ppo.yaml); not shipped,
 # because it lost more at 0.0 / 0.4 than it gained at 0.8 / 1.2 (issue 4's note has the meca eval figures).
 seed: 1
+targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
+paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
 arch: rg
 hidden: 128
 n_envs: 128

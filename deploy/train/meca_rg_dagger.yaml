@@ -12,6 +12,8 @@
 # four stages in one go; it differs from the two-run history only in keeping the DAgger data set across stage
 # 1 -> 2 (a finished run drops it).
 seed: 1
+targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
+paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
 arch: rg
 hidden: 128
 n_envs: 128

@@ -3,6 +3,8 @@
 # PPO from the imitated model kept lowering the low speeds (meca_rg_cont.yaml, meca_rg_lag.yaml), so this run
 # measures the imitation ceiling first. Same actor as meca_rg_ppo.yaml (rg, width 128).
 seed: 1
+targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
+paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
 arch: rg
 hidden: 128
 n_envs: 128

@@ -4,6 +4,8 @@
 # costs the shipped model about 3 points in `meca eval --robot-lag-s 0.05`), replaying the earlier stages'
 # speeds on half of the envs. Everything but the stages equals meca_rg_ppo.yaml (--restage refuses any other change).
 seed: 1
+targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
+paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
 arch: rg
 hidden: 128
 n_envs: 128

@@ -5,6 +5,8 @@
 # that the one shipped model handles all four; each stage hands its best greedy actor (success - 0.25 x contact
 # rate) to the next. Width 128 as printed (IV-B).
 seed: 1
+targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
+paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
 arch: rg
 hidden: 128
 n_envs: 128

@@ -4,6 +4,8 @@
 # targets' velocities that the expert uses? The observation already carries them (the agents estimate them from
 # the mocap frames); the network ignores them unless this switch is on. One fresh run of all four stages.
 seed: 1
+targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
+paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
 arch: rg
 hidden: 128
 use_entity_velocity: true

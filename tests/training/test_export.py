@@ -16,6 +16,7 @@ import yaml
 
 from onboard import spec
 from onboard.model import ModelError, PolicyModel, load_manifest
+from onboard.targets import parse_targets
 from tests.training.test_networks import CONFIGS, make_actor
 from training.checkpoint import (
     CheckpointError,
@@ -26,7 +27,7 @@ from training.checkpoint import (
     set_rng_state,
 )
 from training.export import canonical_sha256, checkpoint_pads, example_inputs, export_onnx, update_manifest
-from training.networks import Critic, CriticConfig
+from training.networks import Actor, ActorConfig, Critic, CriticConfig
 
 PADS = {"robots": 5, "targets": 2, "obstacles": 2}
 REPO = Path(__file__).resolve().parents[2]
@@ -135,6 +136,19 @@ def test_metadata_stamps_layout_physics_pads_and_provenance(exported):
     assert meta["movement_model"] == ("mu_delta" if actor.config.has_movement_model else "none")
     assert meta["software_version"].startswith("meca-hil")
     assert PolicyModel(path).pads == PADS
+    # a train config without `targets` was saved before the presets: it ran on mpe-f5's dynamics
+    assert meta["target_escape"] == "vertex-f5-norm" == PolicyModel(path).target_escape
+
+
+def test_metadata_records_the_canonical_preset_the_model_was_trained_on():
+    from training.export import build_metadata
+
+    actor = Actor(ActorConfig(hidden=16))
+    meta = build_metadata(actor, {"robots": 5, "targets": 2, "obstacles": 2}, {"targets": "calibrated"})
+    assert meta["target_escape"] == parse_targets("calibrated").name
+    assert (
+        build_metadata(actor, {"robots": 5, "targets": 2, "obstacles": 2}, None)["target_escape"] == "unknown"
+    )
 
 
 def test_graph_has_the_contract_names_and_dynamic_axes(exported):

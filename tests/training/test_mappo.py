@@ -118,3 +118,52 @@ def test_a_ppo_stage_with_bc_coef_adds_the_experts_cross_entropy(tmp_path):
     plain.env_obs = plain.env.reset()
     ro = plain._rollout()
     assert ro["expert_actions"] is None and "imitation_loss" not in plain._ppo_update(ro)
+
+
+def test_dagger_teams_split_the_env_slots_and_share_one_data_set(tmp_path):
+    cfg = _tiny(
+        n_robots=6,
+        n_targets=2,
+        n_obstacles=2,
+        n_envs=9,
+        teams=("N6K2L2", "N9K3L2", "N8K2L4"),
+        eval_episodes=6,
+        stages=(StageConfig(target_speed=0.4, dagger_iters=2, updates=0),),
+        dagger=DaggerConfig(steps_per_iter=5, train_movement=True),
+    )
+    tr = Trainer(cfg, tmp_path)
+    assert tr.pads == (8, 3, 4)  # the largest team's observation slots
+    tr.run(max_updates=1)
+    assert [(t.env.n_robots, t.env.n_targets, t.env.n_obstacles, t.env.n_envs) for t in tr.teams] == [
+        (6, 2, 2, 3),
+        (9, 3, 2, 3),
+        (8, 2, 4, 3),
+    ]
+    assert tr.state.agent_samples == 5 * 3 * (6 + 9 + 8)
+    assert tr.dagger_data["label"].shape[0] == tr.state.agent_samples
+    assert tr.dagger_data["robots"].shape[1:] == (8, 4)
+    resumed = trainer_from_checkpoint(tmp_path / "checkpoint.pt", tmp_path / "r")
+    assert [t.env.n_robots for t in resumed.teams] == [6, 9, 8]
+    resumed.run(max_updates=1)
+    assert resumed.state.agent_samples == 2 * 5 * 3 * (6 + 9 + 8)
+
+
+def test_a_bad_team_or_a_missing_init_actor_is_refused(tmp_path):
+    import pytest
+
+    from onboard.errors import ConfigError
+
+    with pytest.raises(ValueError, match="N4K2L2"):
+        _tiny(teams=("N4K2L2",))
+    with pytest.raises(ValueError, match="N6K2"):
+        _tiny(teams=("N6K2",))
+    with pytest.raises(ConfigError, match="nowhere.pt"):
+        Trainer(_tiny(init_actor=str(tmp_path / "nowhere.pt")), tmp_path)
+
+
+def test_init_actor_starts_from_a_checkpoints_actor(tmp_path):
+    a = Trainer(_tiny(eval_episodes=0), tmp_path / "a")
+    a.save_final(tmp_path / "a" / "final.pt")
+    b = Trainer(_tiny(eval_episodes=0, seed=7, init_actor=str(tmp_path / "a" / "final.pt")), tmp_path / "b")
+    for (name, pa), pb in zip(a.actor.state_dict().items(), b.actor.state_dict().values(), strict=True):
+        assert torch.equal(pa, pb), name
