@@ -16,6 +16,7 @@ from onboard.errors import MecaError
 COMMAND_MODULES = (
     "onboard.commands",
     "sim.commands",
+    "sim.study_commands",
     "training.commands",
     "ground.commands",
     "ground.log_commands",
