@@ -92,7 +92,7 @@ class TargetDynamics:
 # Fixed presets by alias. `calibrated` is the default of the env, the evaluator, the plant and missions.
 PRESET_ALIASES: dict[str, TargetDynamics] = {
     "mpe-f5": TargetDynamics("vertex", 5.0, "norm", 0.0),
-    "calibrated": TargetDynamics("vertex", 2.0, "axis", 0.0),
+    "calibrated": TargetDynamics("vertex", 2.5, "axis", 0.5),
 }
 DEFAULT_TARGETS = "calibrated"
 

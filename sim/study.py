@@ -12,6 +12,15 @@ presets are not sampling noise of the starts). Score: the RMS over the eight tas
 points; presets whose RMS is within `tie_points` of the best are ranked by the RMS of their MEL differences
 (steps), then by RMS. Static targets (speed 0) do not depend on the preset: that task runs once.
 
+The choice. Every preset within `tie_points` of the best RMS is a tie (each S% has a standard error of up to
+1.6 points at 1000 episodes, so RMS differences below a point do not separate presets). The paper's own
+MECA-DRL-RG row is evidence about its targets too: it encircles 71.3% / 63.2% of them at 0.8 / 1.2 m/s, so
+1 m/s robots can catch them. Each tied preset is therefore checked for that: the trainer's full-state expert
+(`sim.evaluate` policy `expert`, ORCA horizon 0.1 s between robots, the DAgger stages' setting) is run at 0.8
+and 1.2 m/s, and a preset is `feasible` when the expert reaches the paper's RG rate at both. The chosen preset
+is the feasible tied preset with the lowest MEL RMS (the tie-break of the ranking); with none feasible, the
+ranking's first. RG's numbers are not fitted: the expert only has to be able to reach them.
+
 Results are kept per (task, preset) in the JSON file as they finish, so an interrupted sweep resumes where it
 stopped; a file made with other episode counts or seeds is refused rather than mixed.
 """
@@ -35,6 +44,7 @@ __all__ = [
     "CalibrationTask",
     "Grid",
     "calibrate",
+    "choose",
     "format_markdown",
     "rank",
 ]
@@ -170,6 +180,60 @@ def calibrate(
     return data
 
 
+# Paper Table I, MECA-DRL-RG at 0.8 and 1.2 m/s (S%): what the feasibility check asks of the expert.
+PAPER_RG_FAST = {0.8: 71.3, 1.2: 63.2}
+EXPERT_ROBOT_HORIZON_S = 0.1
+
+
+def choose(
+    out_dir: str | os.PathLike,
+    data: dict,
+    episodes: int = 1000,
+    tie_points: float = 1.0,
+    on_progress: Callable[[int, int, str], None] | None = None,
+) -> dict:
+    """Check the tied presets' feasibility (module doc) and pick one; saves into out_dir/calibrate.json.
+
+    Returns {"chosen", "tie_set", "feasible": {preset: bool}, "expert": {preset: {speed: S%}}}.
+    """
+    path = Path(out_dir) / "calibrate.json"
+    ranking = data.get("ranking", [])
+    if not ranking:
+        raise ValueError("no complete preset to choose from")
+    best = min(r["rms_pct"] for r in ranking)
+    tie_set = [r["preset"] for r in ranking if r["rms_pct"] <= best + tie_points]  # MEL order
+    expert: dict = data.setdefault("expert", {})
+    jobs = [(p, v) for p in tie_set for v in PAPER_RG_FAST]
+    done = sum(1 for p, v in jobs if f"{v:g}" in expert.get(p, {}))
+    t0 = time.perf_counter()
+    for preset, speed in jobs:
+        if f"{speed:g}" in expert.get(preset, {}):
+            continue
+        res = evaluate(
+            "expert",
+            6,
+            2,
+            2,
+            speed,
+            episodes,
+            1,
+            expert_robot_horizon_s=EXPERT_ROBOT_HORIZON_S,
+            targets=preset,
+        )
+        expert.setdefault(preset, {})[f"{speed:g}"] = 100.0 * res.success_rate
+        data["expert_wall_s"] = data.get("expert_wall_s", 0.0) + (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        _save(path, data)
+        done += 1
+        if on_progress:
+            on_progress(done, len(jobs), f"expert {preset} @{speed:g}")
+    feasible = {p: all(expert[p][f"{v:g}"] >= need for v, need in PAPER_RG_FAST.items()) for p in tie_set}
+    chosen = next((p for p in tie_set if feasible[p]), ranking[0]["preset"])
+    data["choice"] = {"chosen": chosen, "tie_set": tie_set, "feasible": feasible, "tie_points": tie_points}
+    _save(path, data)
+    return data["choice"]
+
+
 def _task_result(results: dict, task: CalibrationTask, preset: str) -> dict | None:
     per_task = results.get(task.key, {})
     if task.target_speed <= 0:  # static targets: one run serves every preset
@@ -219,6 +283,20 @@ def format_markdown(data: dict, top: int = 8, tasks: Sequence[CalibrationTask] =
     for row in ranking[:top]:
         cells = " | ".join(f"{row['success_pct'][t.key]:.1f}" for t in tasks)
         lines.append(f"| `{row['preset']}` | {row['rms_pct']:.1f} | {row['mel_rms']:.1f} | {cells} |")
+    choice = data.get("choice")
+    if choice:
+        lines += [
+            "",
+            "Tied presets (RMS within {:g} points of the best), by MEL RMS; the expert's S% at 0.8 / 1.2 m/s "
+            "against the paper's MECA-DRL-RG 71.3 / 63.2:".format(choice["tie_points"]),
+            "",
+            "| preset | expert 0.8 | expert 1.2 | feasible |",
+            "|---|---|---|---|",
+        ]
+        for p in choice["tie_set"]:
+            e = data["expert"][p]
+            mark = "**chosen**" if p == choice["chosen"] else ("yes" if choice["feasible"][p] else "no")
+            lines.append(f"| `{p}` | {e['0.8']:.1f} | {e['1.2']:.1f} | {mark} |")
     return "\n".join(lines)
 
 

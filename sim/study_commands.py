@@ -22,7 +22,9 @@ def register(sub, fmt) -> None:
             "m/s; Table II: N6K2L4, N6K2L6, N8K2L2, N9K3L2 at 0.4 m/s) under every escape preset of a grid\n"
             "(rule x force x limit x sensing radius, onboard/targets.py) and rank the presets by the RMS of\n"
             "the S% differences to the paper (presets within --tie-points of the best: by the RMS of the MEL\n"
-            "differences). Every preset sees the same start positions. Results are saved after each task and\n"
+            "differences). Every preset sees the same start positions. The tied presets are then checked for\n"
+            "feasibility (the full-state expert reaches the paper's RG rates at 0.8 and 1.2 m/s) and the\n"
+            "feasible one with the lowest MEL RMS is chosen (sim/study.py). Results are saved after each task and\n"
             "preset: rerun the same command to resume. Writes OUT/calibrate.json, OUT/calibrate.md and\n"
             "OUT/calibrate.png (with the ground extra's matplotlib).\n"
             "With 1000 episodes a success rate has a standard error of at most 1.6 points."
@@ -55,7 +57,7 @@ def _calibrate(args) -> int:
     from pathlib import Path
 
     from onboard.errors import MecaError
-    from sim.study import PAPER_NODRL, calibrate, format_markdown, parse_grid, plot, rank
+    from sim.study import PAPER_NODRL, calibrate, choose, format_markdown, parse_grid, plot, rank
 
     if args.episodes < 1 or args.seeds < 1:
         raise MecaError("--episodes and --seeds must be >= 1")
@@ -97,6 +99,10 @@ def _calibrate(args) -> int:
         if bar is not None:
             bar.stop()
     data["ranking"] = rank(data, [p.name for p in presets], PAPER_NODRL, args.tie_points)
+    try:
+        choice = choose(args.out, data, args.episodes, args.tie_points, on_progress=progress)
+    except ValueError as exc:
+        raise MecaError(str(exc)) from None
     out = Path(args.out)
     md = format_markdown(data)
     (out / "calibrate.md").write_text(md + "\n")
@@ -105,13 +111,14 @@ def _calibrate(args) -> int:
     except ModuleNotFoundError:
         print("meca: note: no plot (matplotlib comes with the ground extra)", file=sys.stderr)
     if args.json:
-        print(json.dumps({"ranking": data["ranking"], "wall_s": data.get("wall_s")}))
+        print(json.dumps({"ranking": data["ranking"], "choice": choice, "wall_s": data.get("wall_s")}))
         return 0
-    best = data["ranking"][0] if data["ranking"] else None
+    row = next(r for r in data["ranking"] if r["preset"] == choice["chosen"])
     print(md)
-    if best:
-        print(
-            f"\nclosest preset: {best['preset']} (RMS {best['rms_pct']:.1f} S% points, MEL RMS "
-            f"{best['mel_rms']:.1f} steps); sweep time {data.get('wall_s', 0.0) / 60:.1f} min"
-        )
+    print(
+        f"\nchosen preset: {row['preset']} (RMS {row['rms_pct']:.1f} S% points, MEL RMS "
+        f"{row['mel_rms']:.1f} steps, {'feasible' if choice['feasible'].get(row['preset']) else 'none feasible'}); "
+        f"sweep time {data.get('wall_s', 0.0) / 60:.1f} min (NODRL) + "
+        f"{data.get('expert_wall_s', 0.0) / 60:.1f} min (expert)"
+    )
     return 0

@@ -107,6 +107,9 @@ class TrainConfig:
     # the targets' escape preset of every env (onboard.targets; stamped into the exported model's metadata)
     targets: str = DEFAULT_TARGETS
     paper_pairs: str = "neighbour"  # the paper criterion's member pairs, neighbour | all (sim.task)
+    # the success test that ends a training episode and that greedy evaluations count: paper | strict (a model
+    # for missions with `success: strict`, whose rings must be even and hold the target inside)
+    success_criterion: str = "paper"
     # DAgger iterations split their env slots across these team sizes ("N6K2L4": 6 robots, 2 targets, 4
     # obstacles), so that one actor learns every team of paper Table II; () means only the one team above.
     # PPO updates always run on the team above (the centralized critic reads a fixed number of robots).
@@ -155,6 +158,8 @@ class TrainConfig:
             raise ValueError(
                 f"{len(self.teams)} teams need at least as many env slots, n_envs is {self.n_envs}"
             )
+        if self.success_criterion not in ("paper", "strict"):
+            raise ValueError(f"success_criterion must be paper or strict, got {self.success_criterion!r}")
         if self.paper_pairs not in ("neighbour", "all"):
             raise ValueError(f"paper_pairs must be neighbour or all, got {self.paper_pairs!r}")
         if self.reward.mode not in ("paper", "aligned"):

@@ -164,6 +164,7 @@ class Trainer:
         self.pads = tuple(max(1, max(t[i] - (i == 0) for t in sizes)) for i in range(3))
         self.teams: list[_TeamEnv] | None = None  # DAgger team envs of the stage (config `teams`)
         self.log_path = self.run_dir / "log.csv"
+        self._success_key = "success_strict" if cfg.success_criterion == "strict" else "success_paper"
         self.timers: dict[str, float] = {"env": 0.0, "rollout": 0.0, "ppo": 0.0, "movement": 0.0}
 
     # --- environment per stage ---------------------------------------------------------------------------
@@ -187,6 +188,7 @@ class Trainer:
             pads=self.pads,
             targets=c.targets,
             paper_pairs=c.paper_pairs,
+            success_criterion=c.success_criterion,
             robot_lag_s=self.stage_lags(stage, c.n_envs, c.seed * 1000 + stage * 17 + seed_offset),
         )
 
@@ -305,6 +307,7 @@ class Trainer:
                 robot_lag_s=self.stage_lags(stage, b, seed),
                 targets=c.targets,
                 paper_pairs=c.paper_pairs,
+            success_criterion=c.success_criterion,
             )
             expert = NodrlPolicy(
                 n,
@@ -346,7 +349,7 @@ class Trainer:
                 m_masks.append(msk.reshape(-1, msk.shape[-1]))
             if done.any():
                 expert.reset(done)
-                succ += int(np.sum(info["episode"]["success_paper"]))
+                succ += int(np.sum(info["episode"][self._success_key]))
                 eps += int(done.sum())
         team.obs = obs
         return succ, eps, d.steps_per_iter * env.n_envs * env.n_robots
@@ -596,6 +599,7 @@ class Trainer:
             pads=self.pads,
             targets=self.cfg.targets,
             paper_pairs=self.cfg.paper_pairs,
+            success_criterion=self.cfg.success_criterion,
         )
         obs = env.reset()
         done_eps, succ, succ_s, coll = 0, 0, 0, 0
@@ -742,7 +746,8 @@ class Trainer:
             every = 10 if phase == "ppo" else 1
             last_dagger = phase == "dagger" and s.stage_dagger == stage.dagger_iters
             if c.eval_episodes > 0 and (s.global_update % every == 0 or last_dagger):
-                g, _ = self.stage_greedy_success(s.stage)
+                g_paper, g_strict = self.stage_greedy_success(s.stage)
+                g = g_strict if c.success_criterion == "strict" else g_paper  # the criterion trained for
                 row["greedy_success"] = g
                 row["greedy_collision"] = self.last_eval_collision
                 s.history.append((s.global_update, s.stage, g))

@@ -224,3 +224,26 @@ def test_fault_hooks_act_on_the_plant_and_its_mocap_without_a_network():
     assert (node.plant.state()[0] == start).all()  # the start layout of seed 2 again
     with pytest.raises(ConfigError):
         node.apply_control(PlantControl(5, now, "occlude", "nobody", 0.5), now)
+
+
+def test_a_bad_target_escape_preset_is_refused_in_one_line_before_anything_starts():
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "onboard",
+            "sim",
+            "plant",
+            "--target-escape",
+            "vertex-f2-diag",
+            "--duration",
+            "0.1",
+        ],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--target-escape" in lines[0] and "'diag'" in lines[0]

@@ -95,3 +95,20 @@ def test_the_cli_refuses_a_bad_grid_in_one_line_with_exit_2(tmp_path, args, name
 def test_parse_grid_builds_every_combination():
     grid = parse_grid("vertex,centroid", "2,3", "axis", "0,0.5")
     assert len(grid.presets()) == 8
+
+
+def test_the_choice_is_the_feasible_tied_preset_with_the_lowest_mel(tmp_path):
+    from sim.study import PAPER_RG_FAST, choose
+
+    # Slow targets (top speed 0.4 m/s) can be caught at any cap, fast ones (2 m/s) hardly at 1.2.
+    grid = Grid(("vertex",), (1.0, 5.0), ("norm",), (0.0,))
+    data = calibrate(tmp_path, grid, episodes=30, tasks=TASKS)
+    choice = choose(tmp_path, data, episodes=40, tie_points=100.0)  # everything tied
+    assert set(choice["tie_set"]) == {"vertex-f1-norm", "vertex-f5-norm"}
+    expert = json.loads((tmp_path / "calibrate.json").read_text())["expert"]
+    for preset, ok in choice["feasible"].items():
+        assert ok == all(expert[preset][f"{v:g}"] >= need for v, need in PAPER_RG_FAST.items())
+    assert expert["vertex-f1-norm"]["1.2"] > expert["vertex-f5-norm"]["1.2"]
+    feasible = [p for p in choice["tie_set"] if choice["feasible"][p]]
+    assert choice["chosen"] == (feasible[0] if feasible else data["ranking"][0]["preset"])
+    assert "feasible" in format_markdown(data, tasks=TASKS)

@@ -1,0 +1,40 @@
+# The fleet model for the calibrated task (deploy/models/meca_rg.onnx): the targets of the `calibrated` preset
+# (onboard/targets.py), the paper criterion with neighbour pairs, and one actor for every team of paper Table
+# II. DAgger of the centralized expert (sim.baseline.NodrlPolicy: slots at 0.15 m, target feed-forward,
+# dithering, ORCA horizon 0.1 s between robots) through the speed curriculum 0.0 -> 0.4 -> 0.8 -> 1.2 with
+# replay of earlier speeds (`mix_previous`) and a consolidation stage at the missions' 0.4, each iteration's
+# env slots split across seven team sizes (`teams`: groups of 3, 4 and 5, Table II's four teams among them);
+# then MAPPO at 0.4 on N6K2L2 with the imitation anchor (`bc_coef`, as in DAPG). Warm start: the actor of
+# meca_rg_dagger (imitation on the mpe-f5 targets, `init_actor`).
+seed: 1
+targets: calibrated
+paper_pairs: neighbour
+init_actor: deploy/models/meca_rg_dagger_final.pt
+teams: [N6K2L2, N6K2L4, N6K2L6, N7K2L2, N8K2L2, N9K3L2, N10K2L3]
+arch: rg
+hidden: 128
+n_envs: 140
+n_steps: 50
+epochs: 4
+minibatches: 4
+lr: 0.0003
+ent_coef: 0.001
+eval_episodes: 280
+select_collision_weight: 0.25
+checkpoint_every_s: 120
+torch_threads: 1
+reward:
+  mode: aligned
+  success_bonus: 10.0
+  contact_penalty: 1.0
+dagger:
+  steps_per_iter: 50
+  epochs: 2
+  train_movement: true
+stages:
+  - {target_speed: 0.0, dagger_iters: 6, updates: 0, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.4, dagger_iters: 10, updates: 0, mix_previous: 0.25, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.8, dagger_iters: 8, updates: 0, mix_previous: 0.4, expert_robot_horizon_s: 0.1}
+  - {target_speed: 1.2, dagger_iters: 8, updates: 0, mix_previous: 0.5, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.4, dagger_iters: 8, updates: 0, mix_previous: 0.6, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.4, updates: 30, critic_warmup: 8, mix_previous: 0.5, bc_coef: 0.5, expert_robot_horizon_s: 0.1}
