@@ -307,7 +307,7 @@ class Trainer:
                 robot_lag_s=self.stage_lags(stage, b, seed),
                 targets=c.targets,
                 paper_pairs=c.paper_pairs,
-            success_criterion=c.success_criterion,
+                success_criterion=c.success_criterion,
             )
             expert = NodrlPolicy(
                 n,
