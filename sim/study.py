@@ -301,27 +301,40 @@ def format_markdown(data: dict, top: int = 8, tasks: Sequence[CalibrationTask] =
 
 
 def plot(data: dict, path: str | os.PathLike, tasks: Sequence[CalibrationTask] = PAPER_NODRL) -> None:
-    """Two panels: every preset's RMS (sorted), and the best three presets' S% per task against the paper."""
+    """Two panels: every preset's RMS (sorted, the chosen one in blue), and the S% per task of the chosen preset,
+    the lowest-RMS one and the MEL tie-break's first, against the paper."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     ranking = sorted(data.get("ranking", []), key=lambda r: r["rms_pct"])
+    chosen = (data.get("choice") or {}).get("chosen")
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 4.8), gridspec_kw={"width_ratios": [1.2, 1]})
-    ax0.bar(range(len(ranking)), [r["rms_pct"] for r in ranking], color="tab:gray")
+    colours = ["tab:blue" if r["preset"] == chosen else "tab:gray" for r in ranking]
+    ax0.bar(range(len(ranking)), [r["rms_pct"] for r in ranking], color=colours)
     ax0.set_xticks(range(len(ranking)), [r["preset"] for r in ranking], rotation=90, fontsize=6)
     ax0.set_ylabel("RMS of S% differences to the paper [points]")
-    ax0.set_title("MECA-NODRL vs the paper's eight numbers, per escape preset")
+    ax0.set_title("MECA-NODRL vs the paper's eight numbers, per escape preset (blue: chosen)")
     x = range(len(tasks))
     ax1.plot(x, [t.paper_success_pct for t in tasks], "k*-", label="paper MECA-NODRL", markersize=10)
-    for row in data.get("ranking", [])[:3]:
-        ax1.plot(x, [row["success_pct"][t.key] for t in tasks], "o--", label=f"{row['preset']}")
+    shown = []
+    for name in (
+        chosen,
+        ranking[0]["preset"] if ranking else None,
+        (data.get("ranking") or [{}])[0].get("preset"),
+    ):
+        if name and name not in shown:
+            shown.append(name)
+    by_name = {r["preset"]: r for r in ranking}
+    for name in shown:
+        label = name + (" (chosen)" if name == chosen else "")
+        ax1.plot(x, [by_name[name]["success_pct"][t.key] for t in tasks], "o--", label=label)
     ax1.set_xticks(list(x), [t.key for t in tasks], rotation=30, fontsize=8)
     ax1.set_ylabel("S% (paper criterion, neighbour pairs)")
     ax1.set_ylim(0, 100)
     ax1.legend(fontsize=8)
-    ax1.set_title("Best presets per task")
+    ax1.set_title("S% per task")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
