@@ -548,3 +548,12 @@ def test_tls_router_lets_a_robot_publish_status_but_not_mission_commands(tmp_pat
     finally:
         for session in reversed(sessions):
             session.close()
+
+
+def test_the_ring_mission_flies_the_ring_model_on_the_strict_test():
+    from onboard.model import PolicyModel
+    from onboard.targets import canonical_name
+
+    ring = load_mission(DEPLOY / "mission-ring.yaml")
+    assert ring.success == "strict" and ring.model == DEPLOY / "models" / "meca_rg_ring.onnx"
+    assert PolicyModel(ring.model).target_escape == canonical_name(ring.target_escape)  # trained on its targets

@@ -24,3 +24,9 @@ def test_the_shipped_model_was_trained_by_meca_rg_yaml():
     # since then read as their defaults, as a resumed run reads them).
     ran = config_from_dict(json.loads((DEPLOY / "models" / "meca_rg_train_config.json").read_text()))
     assert load_train_config(DEPLOY / "train" / "meca_rg.yaml") == ran
+
+
+def test_the_ring_model_was_trained_by_meca_rg_ring_yaml():
+    ran = config_from_dict(json.loads((DEPLOY / "models" / "meca_rg_ring_train_config.json").read_text()))
+    assert load_train_config(DEPLOY / "train" / "meca_rg_ring.yaml") == ran
+    assert ran.success_criterion == "strict" and ran.dagger.expert_slot_radius == 0.2
