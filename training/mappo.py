@@ -270,29 +270,32 @@ class Trainer:
     # --- DAgger warm start -------------------------------------------------------------------------------
     def _stage_expert(self, stage: int) -> NodrlPolicy:
         """The stage's centralized expert (DAgger labels, and PPO's imitation term); made once per stage."""
-        c, d = self.cfg, self.cfg.dagger
         if self.expert is None:
-            horizon = c.stages[stage].expert_robot_horizon_s
-            self.expert = NodrlPolicy(
-                c.n_robots,
-                c.n_targets,
-                slot_radius=d.expert_slot_radius,
-                dither=d.expert_dither,
-                safety_margin_m=d.expert_safety_margin,
-                **(
-                    dict(time_horizon_s=horizon, time_horizon_target_s=NodrlConfig().time_horizon_s)
-                    if horizon > 0
-                    else {}
-                ),
-            )
+            self.expert = self._make_expert(stage, self.cfg.n_robots, self.cfg.n_targets)
         return self.expert
+
+    def _make_expert(self, stage: int, n_robots: int, n_targets: int) -> NodrlPolicy:
+        """The DAgger expert of the config and stage for a team of n_robots and n_targets."""
+        d = self.cfg.dagger
+        horizon = self.cfg.stages[stage].expert_robot_horizon_s
+        return NodrlPolicy(
+            n_robots,
+            n_targets,
+            slot_radius=d.expert_slot_radius,
+            dither=d.expert_dither,
+            safety_margin_m=d.expert_safety_margin,
+            **(
+                dict(time_horizon_s=horizon, time_horizon_target_s=NodrlConfig().time_horizon_s)
+                if horizon > 0
+                else {}
+            ),
+        )
 
     def _team_envs(self, stage: int) -> list[_TeamEnv]:
         """One env and expert per DAgger team of the config, the stage's env slots split evenly among them."""
-        c, d = self.cfg, self.cfg.dagger
+        c = self.cfg
         teams = c.team_sizes
         slots = [c.n_envs // len(teams) + (i < c.n_envs % len(teams)) for i in range(len(teams))]
-        horizon = c.stages[stage].expert_robot_horizon_s
         out = []
         for i, ((n, k, l), b) in enumerate(zip(teams, slots, strict=True)):
             seed = c.seed * 1000 + stage * 17 + 101 * (i + 1)
@@ -309,19 +312,7 @@ class Trainer:
                 paper_pairs=c.paper_pairs,
                 success_criterion=c.success_criterion,
             )
-            expert = NodrlPolicy(
-                n,
-                k,
-                slot_radius=d.expert_slot_radius,
-                dither=d.expert_dither,
-                safety_margin_m=d.expert_safety_margin,
-                **(
-                    dict(time_horizon_s=horizon, time_horizon_target_s=NodrlConfig().time_horizon_s)
-                    if horizon > 0
-                    else {}
-                ),
-            )
-            out.append(_TeamEnv(env, expert, env.reset()))
+            out.append(_TeamEnv(env, self._make_expert(stage, n, k), env.reset()))
         return out
 
     def _dagger_collect(self, team: _TeamEnv, bufs: dict, labels: list, m_labels: list, m_masks: list):

@@ -22,7 +22,7 @@ ent_coef: 0.001
 eval_episodes: 280
 select_collision_weight: 0.25
 checkpoint_every_s: 120
-torch_threads: 1
+torch_threads: 2
 reward:
   mode: aligned
   success_bonus: 10.0
