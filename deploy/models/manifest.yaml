@@ -102,8 +102,8 @@ models:
     train_config_sha256: 467099172b034c664f33f222eb65ca4d9065e764211fa94f07dd8b7e1419d1e7
     software_version: meca-hil 0.1.0
     graph: fused
-- name: meca_rg
-  file: meca_rg.onnx
+- name: meca_rg_mpe
+  file: meca_rg_mpe.onnx
   sha256: 0773c91dbf136de59a162bfadd205f9ff68484e51e021f201e03bcb455f1aa42
   created: '2026-12-15T03:27:44+00:00'
   arch: rg
@@ -152,6 +152,33 @@ models:
     actor_config: '{"arch": "rg", "hidden": 128, "leaky_relu_slope": 0.2, "movement_target_frame": false, "use_entity_velocity":
       false}'
     train_config_sha256: 1785c11cdd42f76490f9186d2dc884d911f03c44bbae23debf50c4d8a59c156b
+    target_escape: vertex-f2.5-axis-s0.5
+    software_version: meca-hil 0.1.0
+    graph: fused
+- name: meca_rg
+  file: meca_rg.onnx
+  sha256: c7eb0690cac2d82087ad4aae505a20ed34cb47ed7c42786b8f61ad874e3fbad1
+  created: '2026-12-17T05:59:44+00:00'
+  arch: rg
+  metadata:
+    obs_layout_version: '1'
+    obs_keys: ego,robots,robots_mask,targets,targets_mask,obstacles,obstacles_mask
+    dt_s: '0.1'
+    robot_max_speed_mps: '1.0'
+    accel_mps2: '5.0'
+    damping: '0.25'
+    visual_radius_m: '1.6'
+    n_actions: '5'
+    pad_robots: '9'
+    pad_targets: '3'
+    pad_obstacles: '6'
+    arch: rg
+    hidden: '128'
+    use_entity_velocity: 'false'
+    movement_model: mu_delta
+    actor_config: '{"arch": "rg", "hidden": 128, "leaky_relu_slope": 0.2, "movement_target_frame": false, "use_entity_velocity":
+      false}'
+    train_config_sha256: 0c37290d7e8b0d804667b7c001bd1fe1b56423b1b2081c340a0eaae3b811752a
     target_escape: vertex-f2.5-axis-s0.5
     software_version: meca-hil 0.1.0
     graph: fused

@@ -1,27 +1,29 @@
-# The shipped model's training (deploy/models/meca_rg.onnx, issue 4): the four DAgger stages of
-# meca_rg_dagger.yaml (imitation of the centralized expert through 0.0 -> 0.4 -> 0.8 -> 0.4, see there), then
-# MAPPO at the missions' 0.4 with half of the envs replaying the earlier stages' speeds (0.0, 0.4, 0.8), the
-# aligned reward, and an imitation anchor: each PPO loss adds bc_coef x the cross-entropy to the expert's action
-# on every rollout state (`bc_coef`, as in DAPG). Plain PPO from an imitated actor lowered success here (README);
-# anchored it keeps the low speeds and improves them a little. Stage 4: 30 updates, bc_coef 0.5 (8 critic-only
-# first: imitation leaves the critic untrained); stage 5: 100 updates, bc_coef 0.2.
-# How it ran on this 2-core machine: meca_rg_dagger.yaml's two runs (37.6 min), then this file on a copy of
-# that run, twice (`meca train --config deploy/train/meca_rg.yaml --run-dir runs/meca_rg_bc --resume --restage`;
-# stage 4 in 4.2 min, then stage 5, added to the file after stage 4 had run, in 14.2 min): 56.0 min and
-# 7,142,400 agent-samples in all. A fresh run of this file runs the six stages in one go (keeping the DAgger
-# data set across stage 1 -> 2, which the history's stop dropped).
+# The fleet model for the calibrated task (deploy/models/meca_rg.onnx): the targets of the `calibrated` preset
+# (onboard/targets.py), the paper criterion with neighbour pairs, and one actor for every team of paper Table
+# II. DAgger of the centralized expert (sim.baseline.NodrlPolicy: slots at 0.15 m, target feed-forward,
+# dithering, ORCA horizon 0.1 s between robots) through the speed curriculum 0.0 -> 0.4 -> 0.8 -> 1.2 with
+# replay of earlier speeds (`mix_previous`) and a consolidation stage at the missions' 0.4, each iteration's
+# env slots split across seven team sizes (`teams`: groups of 3, 4 and 5, Table II's four teams among them);
+# then 30 MAPPO updates at 0.4 on N6K2L2 (the critic reads six robots) with the imitation anchor (`bc_coef`,
+# as in DAPG). Warm start: the actor of meca_rg_dagger (imitation on the mpe-f5 targets, `init_actor`).
+# How it ran (`meca train --config deploy/train/meca_rg.yaml --run-dir runs/meca_rg`): stages 0-1 with one torch
+# thread beside another training run, then resumed twice with `--resume --restage`: two threads from stage 2,
+# and stage 4 cut from 8 to 5 DAgger iterations before it started; 54.2 min of the trainer's wall-clock and
+# 3,184,000 agent-samples in all (docs/results.md). A fresh run of this file runs the six stages in one go.
 seed: 1
-targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
-paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
+targets: calibrated
+paper_pairs: neighbour
+init_actor: deploy/models/meca_rg_dagger_final.pt
+teams: [N6K2L2, N6K2L4, N6K2L6, N7K2L2, N8K2L2, N9K3L2, N10K2L3]
 arch: rg
 hidden: 128
-n_envs: 128
+n_envs: 140
 n_steps: 50
 epochs: 4
 minibatches: 4
 lr: 0.0003
 ent_coef: 0.001
-eval_episodes: 256
+eval_episodes: 280
 select_collision_weight: 0.25
 checkpoint_every_s: 120
 torch_threads: 2
@@ -34,9 +36,9 @@ dagger:
   epochs: 2
   train_movement: true
 stages:
-  - {target_speed: 0.0, dagger_iters: 16, updates: 0}
-  - {target_speed: 0.4, dagger_iters: 16, updates: 0, mix_previous: 0.25}
-  - {target_speed: 0.8, dagger_iters: 16, updates: 0, mix_previous: 0.4, expert_robot_horizon_s: 0.1}
-  - {target_speed: 0.4, dagger_iters: 8, updates: 0, mix_previous: 0.5, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.0, dagger_iters: 6, updates: 0, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.4, dagger_iters: 10, updates: 0, mix_previous: 0.25, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.8, dagger_iters: 8, updates: 0, mix_previous: 0.4, expert_robot_horizon_s: 0.1}
+  - {target_speed: 1.2, dagger_iters: 8, updates: 0, mix_previous: 0.5, expert_robot_horizon_s: 0.1}
+  - {target_speed: 0.4, dagger_iters: 5, updates: 0, mix_previous: 0.6, expert_robot_horizon_s: 0.1}
   - {target_speed: 0.4, updates: 30, critic_warmup: 8, mix_previous: 0.5, bc_coef: 0.5, expert_robot_horizon_s: 0.1}
-  - {target_speed: 0.4, updates: 100, critic_warmup: 0, mix_previous: 0.5, bc_coef: 0.2, expert_robot_horizon_s: 0.1}
