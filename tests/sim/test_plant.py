@@ -3,6 +3,7 @@ determinism, the control and truth messages, and the bench."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -178,7 +179,8 @@ def test_targets_of_a_large_fleet_flee_from_their_nearest_robots():
     robots = tuple(RobotSpec(f"r{i}", f"r{i}") for i in range(20))
     start = {f"r{i}": (-1.2 + 0.12 * i, -1.0) for i in range(20)}
     start["t1"] = (0.0, -0.6)
-    sc = Scene(robots=robots, targets=(TargetSpec("t1", "t1"),))
+    # no sensing radius: the target keeps fleeing however far it got (the calibrated one stops 0.5 m away)
+    sc = Scene(robots=robots, targets=(TargetSpec("t1", "t1"),), target_escape="vertex-f2.5-axis")
     plant = Plant(sc, positions=start)
     plant.advance_to(1.0)
     x, y = plant.position("t1")
@@ -201,6 +203,8 @@ def test_targets_wait_while_inactive_and_with_zero_speed():
 
 def test_fleeing_targets_stay_in_the_arena_box():
     fleet, mission = load_fleet("deploy/fleet.yaml"), load_mission("deploy/mission.yaml")
+    # the calibrated preset without its sensing radius, so that both targets keep running to the walls
+    mission = dataclasses.replace(mission, target_escape="vertex-f2.5-axis")
     sc = Scene.from_configs(fleet, mission)
     plant = Plant(sc, seed=4)
     (x0, x1), (y0, y1) = sc.arena_x_m, sc.arena_y_m
