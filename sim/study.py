@@ -127,6 +127,14 @@ def _save(path: Path, data: dict) -> None:
     os.replace(tmp, path)  # atomic: a crash leaves the previous complete file
 
 
+def _checkpoint(path: Path, data: dict, clock: str, t0: float, done: int) -> tuple[float, int]:
+    """After one evaluation: add its time to data[clock], save the file, count it; returns (new t0, done)."""
+    now = time.perf_counter()
+    data[clock] = data.get(clock, 0.0) + (now - t0)
+    _save(path, data)
+    return time.perf_counter(), done + 1
+
+
 def calibrate(
     out_dir: str | os.PathLike,
     grid: Grid | None = None,
@@ -169,10 +177,7 @@ def calibrate(
             targets=preset,
         )
         results.setdefault(task.key, {})[preset.name] = _result_entry(task, res)
-        data["wall_s"] = data.get("wall_s", 0.0) + (time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        _save(path, data)
-        done += 1
+        t0, done = _checkpoint(path, data, "wall_s", t0, done)
         if on_progress:
             on_progress(done, len(jobs), f"{task.key} {preset.name}")
     data["ranking"] = rank(data, [p.name for p in presets], tasks)
@@ -221,10 +226,7 @@ def choose(
             targets=preset,
         )
         expert.setdefault(preset, {})[f"{speed:g}"] = 100.0 * res.success_rate
-        data["expert_wall_s"] = data.get("expert_wall_s", 0.0) + (time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        _save(path, data)
-        done += 1
+        t0, done = _checkpoint(path, data, "expert_wall_s", t0, done)
         if on_progress:
             on_progress(done, len(jobs), f"expert {preset} @{speed:g}")
     feasible = {p: all(expert[p][f"{v:g}"] >= need for v, need in PAPER_RG_FAST.items()) for p in tie_set}
