@@ -157,8 +157,8 @@ models:
     graph: fused
 - name: meca_rg
   file: meca_rg.onnx
-  sha256: c7eb0690cac2d82087ad4aae505a20ed34cb47ed7c42786b8f61ad874e3fbad1
-  created: '2026-12-17T05:59:44+00:00'
+  sha256: caff495f831cecbbadb4223328950303f241beecf194f18e386983d3bf24bf8a
+  created: '2026-12-17T06:45:59+00:00'
   arch: rg
   metadata:
     obs_layout_version: '1'
@@ -178,7 +178,7 @@ models:
     movement_model: mu_delta
     actor_config: '{"arch": "rg", "hidden": 128, "leaky_relu_slope": 0.2, "movement_target_frame": false, "use_entity_velocity":
       false}'
-    train_config_sha256: 0c37290d7e8b0d804667b7c001bd1fe1b56423b1b2081c340a0eaae3b811752a
+    train_config_sha256: 799dca6cd10c2eefbeffdc251485a9efa396a288b60031188a8bc0767174e973
     target_escape: vertex-f2.5-axis-s0.5
     software_version: meca-hil 0.1.0
     graph: fused
