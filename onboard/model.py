@@ -24,6 +24,7 @@ import numpy as np
 
 from onboard import spec
 from onboard.errors import ConfigError
+from onboard.targets import canonical_name
 
 INPUT_NAMES = spec.OBS_KEYS
 OUTPUT_NAMES = ("logits", "predicted_targets")
@@ -184,7 +185,7 @@ class PolicyModel:
     def target_escape(self) -> str:
         """The escape preset (onboard.targets canonical name) the model was trained on; models exported
         before the metadata had it were trained on mpe-f5's dynamics."""
-        return self.metadata.get("target_escape", "vertex-f5-norm")
+        return self.metadata.get("target_escape") or canonical_name("mpe-f5")
 
     @property
     def arch(self) -> str:

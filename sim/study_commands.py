@@ -54,6 +54,7 @@ def register(sub, fmt) -> None:
 
 def _calibrate(args) -> int:
     import json
+    import time
     from pathlib import Path
 
     from onboard.errors import MecaError
@@ -82,13 +83,13 @@ def _calibrate(args) -> int:
             bar.start()
         except ModuleNotFoundError:
             bar = None
-    t0 = __import__("time").perf_counter()
+    t0 = time.perf_counter()
 
     def progress(done: int, total: int, label: str) -> None:
         if bar is not None:
             bar.update(bar_task, completed=done, total=total, description=label)
         else:
-            el = __import__("time").perf_counter() - t0
+            el = time.perf_counter() - t0
             print(f"calibrate {done}/{total} ({el:.0f} s) {label}", file=sys.stderr, flush=True)
 
     try:
