@@ -24,6 +24,7 @@ from typing import Any
 import yaml
 
 from onboard.errors import ConfigError
+from onboard.keys import ID_PATTERN
 from onboard.targets import DEFAULT_TARGETS, parse_targets
 
 FILEVERSION = 1
@@ -35,8 +36,7 @@ KEY_MIN_BYTES = 32  # HMAC-SHA256 keys shorter than the hash add no strength (RF
 KEY_MAX_BYTES = 1024
 
 # Names that appear in zenoh key expressions (meca/<fleet>/robot/<id>/...): no '/', '*', '$', '?', '#'.
-# The same rule as onboard.keys.ID_RE (a test keeps them equal; this module cannot import onboard.keys).
-NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+NAME_RE = re.compile(ID_PATTERN)  # ids of robots, bodies and fleets (fullmatch): onboard.keys.ID_PATTERN
 _NAME_DESC = "a name of 1 to 64 letters, digits, '_' or '-' that starts with a letter or digit"
 _ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 

@@ -27,7 +27,8 @@ from onboard.errors import MecaError
 ROOT = "meca"
 ID_MAX_LEN = 64
 # `\Z`, not `$`: `$` also matches before a trailing newline.
-ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}\Z")
+ID_PATTERN = "[A-Za-z0-9][A-Za-z0-9_-]{0,63}"  # an id: fleet, robot, body, role, node (1-64 characters)
+ID_RE = re.compile(ID_PATTERN + r"\Z")
 
 # Topic names, as returned by `parse`; `onboard.protocol.TOPIC_SCHEMAS` maps them to message schemas.
 MOCAP = "mocap"

@@ -435,7 +435,7 @@ class Observer:
         """An unsigned mission command, as a stray process on the network would send it."""
         now = self.clock.now_ns()
         cmd = MissionCommand(
-            seq=now, t_ns=now, kind=kind, mission_id="stray", fleet=self.fleet, sender="stray"
+            seq=now, t_ns=now, kind=kind, mission_id="stray", fleet=self.fleet, sender="stray", params={}
         )
         self._mission.put(encode(cmd))
 

@@ -65,20 +65,28 @@ HIL reports, see `Plant.truth` for the layout; `decode_truth` checks it.
 from __future__ import annotations
 
 import collections
-import json
 import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import msgspec
 import numpy as np
 import pymunk
 import pymunk.batch
 
 from onboard import protocol
 from onboard.errors import ConfigError
-from onboard.protocol import RawBody, RawMocapFrame, WireError
+from onboard.messages import (
+    CONTROL_ACTIONS,
+    PlantControl,
+    PlantTruth,
+    RawBody,
+    RawMocapFrame,
+    decode,
+    encode,
+)
 from onboard.spec import DAMPING, DT_S, MASS_KG, SPAWN_SIDE_M
 from onboard.targets import DEFAULT_TARGETS, TargetDynamics, parse_targets
 from sim.escape import make_escape
@@ -788,185 +796,28 @@ class Plant:
         return out
 
 
-_TRUTH_ENCODER = json.JSONEncoder(allow_nan=False, sort_keys=True, separators=(",", ":"))
-_TRUTH_KEYS = frozenset(
-    (
-        "v",
-        "t_ns",
-        "sim_time_s",
-        "resets",
-        "seed",
-        "targets_active",
-        "robots",
-        "targets",
-        "contacts",
-        "contact_pairs",
-        "separation_m",
-        "min_separation_m",
-    )
-)
-TRUTH_MAX_BYTES = 1 << 20
+# --- Truth and fault control on the wire (declared in onboard.messages) --------------------------------------
 
 
 def encode_truth(truth: Mapping[str, Any]) -> bytes:
-    """Compact JSON bytes of a `Plant.truth` dict."""
-    return _TRUTH_ENCODER.encode(truth).encode("ascii")
+    """Compact JSON bytes of a `Plant.truth` dict, keys sorted."""
+    return msgspec.json.encode(truth, order="sorted")
 
 
 def decode_truth(payload: bytes) -> dict[str, Any]:
-    """The truth dict of a payload; WireError when it is not a version-1 truth message with every key."""
-    obj = _loads_strict(payload, TRUTH_MAX_BYTES)
-    missing = _TRUTH_KEYS - obj.keys()
-    if missing:
-        raise WireError("malformed", f"truth: missing {', '.join(sorted(missing))}")
-    if obj["v"] != TRUTH_VERSION:
-        raise WireError("version", f"truth: v must be {TRUTH_VERSION}, got {obj['v']!r:.20}")
-    if type(obj["t_ns"]) is not int or not all(
-        type(obj[k]) is dict for k in ("robots", "targets", "contacts")
-    ):
-        raise WireError("malformed", "truth: t_ns must be an integer, robots/targets/contacts objects")
-    return obj
-
-
-# --- Fault control messages ---------------------------------------------------------------------------------
-
-CONTROL_VERSION = 1
-CONTROL_ACTIONS = ("occlude", "dropout", "latency", "noise", "reset")
-CONTROL_MAX_BYTES = 4096
-_CONTROL_KEYS = frozenset(("v", "seq", "t_ns", "action", "body", "duration_s", "value"))
-_CONTROL_REQUIRED = frozenset(("v", "seq", "t_ns", "action"))
-MAX_FAULT_DURATION_S = 3600.0
-_VALUE_RANGE = {
-    "dropout": (0.0, 100.0),
-    "latency": (0.0, 10_000.0),
-    "noise": (0.0, 1000.0),
-    "reset": (0.0, 2.0**53),
-}
-
-
-def _bad(message: str) -> WireError:
-    return WireError("malformed", f"plant control: {message}")
-
-
-@dataclass(frozen=True)
-class PlantControl:
-    """A fault or reset order to the sim plant (module doc: actions, fields and units)."""
-
-    seq: int
-    t_ns: int
-    action: str
-    body: str = ""
-    duration_s: float = 0.0
-    value: float | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("seq", "t_ns"):
-            x = getattr(self, name)
-            if type(x) is not int or not 0 <= x <= protocol.MAX_UINT:
-                raise _bad(f"{name}: expected an integer in 0..{protocol.MAX_UINT}, got {x!r:.40}")
-        if type(self.action) is not str or self.action not in CONTROL_ACTIONS:
-            raise _bad(f"action: {self.action!r:.40} is not one of {', '.join(CONTROL_ACTIONS)}")
-        if (
-            type(self.body) is not str
-            or len(self.body) > protocol.BODY_NAME_MAX_LEN
-            or not self.body.isprintable()
-        ):
-            raise _bad(
-                f"body: expected a printable string of at most {protocol.BODY_NAME_MAX_LEN} characters"
-            )
-        d = self.duration_s
-        if type(d) is int:
-            object.__setattr__(self, "duration_s", d := float(d))
-        if type(d) is not float or not 0.0 <= d <= MAX_FAULT_DURATION_S:
-            raise _bad(f"duration_s: expected a number in [0, {MAX_FAULT_DURATION_S:g}], got {d!r:.40}")
-        v = self.value
-        if v is not None:
-            if type(v) is int:
-                object.__setattr__(self, "value", v := float(v))
-            lo, hi = _VALUE_RANGE.get(self.action, (-math.inf, math.inf))
-            if type(v) is not float or not lo <= v <= hi:
-                raise _bad(f"value: expected a number in [{lo:g}, {hi:g}] for {self.action}, got {v!r:.40}")
-        if self.action == "occlude" and (not self.body or d <= 0.0):
-            raise _bad("occlude needs a body and duration_s > 0")
-        if self.action == "dropout" and d <= 0.0:
-            raise _bad("dropout needs duration_s > 0")
-        if self.action in ("latency", "noise") and v is None:
-            raise _bad(f"{self.action} needs a value")
-        if self.action == "reset" and v is not None and v != math.floor(v):
-            raise _bad("reset: value (the seed) must be an integer")
+    """The truth dict of a payload, extra keys kept; WireError when it is not a valid PlantTruth."""
+    decode(PlantTruth, payload)
+    return msgspec.json.decode(payload)
 
 
 def encode_control(c: PlantControl) -> bytes:
     """Canonical JSON bytes of a control message."""
-    obj = {
-        "v": CONTROL_VERSION,
-        "seq": c.seq,
-        "t_ns": c.t_ns,
-        "action": c.action,
-        "body": c.body,
-        "duration_s": c.duration_s,
-        "value": c.value,
-    }
-    return _TRUTH_ENCODER.encode(obj).encode("ascii")
-
-
-def _reject_constant(name: str) -> float:
-    raise _bad(f"non-finite number literal {name}")
-
-
-def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    d = dict(pairs)
-    if len(d) != len(pairs):
-        raise _bad("duplicate field")
-    return d
-
-
-_DECODER = json.JSONDecoder(parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
-
-
-def _loads_strict(payload: Any, max_bytes: int) -> dict[str, Any]:
-    if isinstance(payload, (bytearray, memoryview)):
-        payload = bytes(payload)
-    if type(payload) is not bytes:
-        raise _bad(f"expected bytes, got {type(payload).__name__}")
-    if len(payload) > max_bytes:
-        raise WireError("oversized", f"{len(payload)} bytes > {max_bytes}")
-    try:
-        obj = _DECODER.decode(payload.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
-        if isinstance(exc, WireError):
-            raise
-        raise _bad(f"not UTF-8 JSON: {exc}") from None
-    if type(obj) is not dict:
-        raise _bad(f"expected an object, got {type(obj).__name__}")
-    return obj
+    return encode(c)
 
 
 def decode_control(payload: bytes) -> PlantControl:
     """Strict decode of a control message; raises only WireError (reason malformed, oversized or version)."""
-    obj = _loads_strict(payload, CONTROL_MAX_BYTES)
-    unknown = obj.keys() - _CONTROL_KEYS
-    if unknown:
-        raise _bad(f"unknown field {sorted(unknown)[0]!r:.40}")
-    missing = _CONTROL_REQUIRED - obj.keys()
-    if missing:
-        raise _bad(f"missing field {sorted(missing)[0]!r}")
-    if type(obj["v"]) is not int or obj["v"] != CONTROL_VERSION:
-        raise WireError("version", f"plant control: v must be {CONTROL_VERSION}, got {obj['v']!r:.20}")
-    for name in ("duration_s", "value"):
-        if type(obj.get(name)) is bool:
-            raise _bad(f"{name}: expected a number, got bool")
-    try:
-        return PlantControl(
-            seq=obj["seq"],
-            t_ns=obj["t_ns"],
-            action=obj["action"],
-            body=obj.get("body", ""),
-            duration_s=obj.get("duration_s", 0.0),
-            value=obj.get("value"),
-        )
-    except OverflowError:
-        raise _bad("number too large") from None
+    return decode(PlantControl, payload)
 
 
 # --- Mocap emulation ----------------------------------------------------------------------------------------

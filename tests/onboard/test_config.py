@@ -406,7 +406,12 @@ def test_config_module_imports_only_stdlib_and_yaml():
         elif isinstance(node, ast.ImportFrom):
             imported.add(node.module or "")
     outside = {m for m in imported if m.split(".")[0] not in sys.stdlib_module_names}
-    assert outside == {"yaml", "onboard.errors", "onboard.targets"}
+    assert outside == {
+        "yaml",
+        "onboard.errors",
+        "onboard.keys",
+        "onboard.targets",
+    }  # those three: stdlib only
 
 
 def test_the_target_presets_module_imports_only_stdlib_at_the_top():
@@ -556,4 +561,6 @@ def test_the_ring_mission_flies_the_ring_model_on_the_strict_test():
 
     ring = load_mission(DEPLOY / "mission-ring.yaml")
     assert ring.success == "strict" and ring.model == DEPLOY / "models" / "meca_rg_ring.onnx"
-    assert PolicyModel(ring.model).target_escape == canonical_name(ring.target_escape)  # trained on its targets
+    assert PolicyModel(ring.model).target_escape == canonical_name(
+        ring.target_escape
+    )  # trained on its targets

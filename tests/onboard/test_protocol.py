@@ -16,6 +16,7 @@ from onboard.protocol import (
     AuthError,
     MissionCommand,
     MissionSigner,
+    MissionState,
     MissionVerifier,
     MocapBody,
     MocapFrame,
@@ -32,10 +33,10 @@ T0 = 1_700_000_000_000_000_000  # [ns]
 
 
 def frame(n_bodies: int = 4) -> MocapFrame:
-    bodies = [MocapBody(f"r{i}", "robot", (0.1 * i, -0.2), (0.01, -0.5)) for i in range(n_bodies - 2)]
+    bodies = [MocapBody(f"r{i}", "robot", (0.1 * i, -0.2), (0.01, -0.5), True) for i in range(n_bodies - 2)]
     bodies += [
         MocapBody("t0", "target", (1.5, 0.0), None, valid=False),
-        MocapBody("o0", "obstacle", (0.0, 0.3)),
+        MocapBody("o0", "obstacle", (0.0, 0.3), None, True),
     ]
     return MocapFrame(seq=7, t_ns=T0, bodies=tuple(bodies))
 
@@ -71,9 +72,9 @@ MESSAGES = [
     MocapFrame(0, 0, ()),
     command(),
     status(),
-    RobotStatus(seq=0, t_ns=0, robot_id="r2", state="IDLE"),
+    RobotStatus(0, 0, "r2", "IDLE", None, None, None, 0, 0, 0, ""),
     mission(),
-    MissionCommand(0, 0, "heartbeat", "m", FLEET),
+    MissionCommand(0, 0, "heartbeat", "m", FLEET, "ground", {}),
     SignedMission(mission(), "0" * 64),
 ]
 
@@ -139,15 +140,24 @@ def test_decoded_pairs_are_tuples_and_frozen():
 
 
 def test_code_may_build_messages_from_numpy_values():
-    b = MocapBody("r1", "robot", np.array([0.5, -0.25]), np.float32([0.1, 0.2]))
-    cmd = RobotCommand(np.int64(1), np.int64(T0), "r1", np.int64(2), np.array([-0.5, 0.0]))
-    assert b.position_m == (0.5, -0.25) and type(b.position_m[0]) is float
-    assert cmd.action == 2 and type(cmd.action) is int and cmd.velocity_mps == (-0.5, 0.0)
-    assert protocol.decode_robot_command(protocol.encode(cmd)) == cmd
-    m = MissionCommand(np.int64(1), 1, "start", "m", FLEET, params={"n": np.int64(3), "x": np.float32(0.5)})
-    assert dict(m.params) == {"n": 3, "x": 0.5} and type(m.params["n"]) is int
-    with pytest.raises(ProtocolError):
-        MocapBody(["r1"], "robot", (0.0, 0.0))  # type: ignore[arg-type]
+    b = MocapBody("r1", "robot", np.array([0.5, -0.25]), np.float32([0.1, 0.2]), np.bool_(True))
+    f = protocol.decode_mocap_frame(protocol.encode(MocapFrame(np.int64(1), np.int64(T0), (b,))))
+    assert f.bodies[0].position_m == (0.5, -0.25) and type(f.bodies[0].position_m[0]) is float
+    cmd = RobotCommand(np.int64(1), np.int64(T0), "r1", np.int64(2), np.array([-0.5, 0.0]), "run")
+    back = protocol.decode_robot_command(protocol.encode(cmd))
+    assert back.action == 2 and type(back.action) is int and back.velocity_mps == (-0.5, 0.0)
+    m = MissionCommand(np.int64(1), 1, "start", "m", FLEET, "g", {"n": np.int64(3), "x": np.float32(0.5)})
+    params = protocol.decode_mission_command(protocol.encode(m)).params
+    assert params == {"n": 3, "x": 0.5} and type(params["n"]) is int
+    with pytest.raises(ProtocolError, match="id"):
+        protocol.encode(MocapFrame(1, 1, (MocapBody(["r1"], "robot", (0.0, 0.0), None, True),)))
+
+
+def test_encoding_is_canonical_whatever_types_code_gave():
+    cmd = RobotCommand(1, 2, "r1", 0, (1, -1), "run")  # ints for the float pair
+    payload = protocol.encode(cmd)
+    assert b'"velocity_mps":[1.0,-1.0]' in payload
+    assert protocol.encode(protocol.decode_robot_command(payload)) == payload
 
 
 def test_integers_are_accepted_for_float_fields():
@@ -161,15 +171,52 @@ def test_bytearray_and_memoryview_payloads_decode():
     assert protocol.decode_mocap_frame(memoryview(payload)) == frame()
 
 
-def test_building_an_invalid_message_in_code_raises_protocol_error():
-    with pytest.raises(ProtocolError, match="action"):
-        RobotCommand(1, 1, "r1", 5, (0.0, 0.0))
+def test_an_invalid_message_built_in_code_is_refused_with_its_path():
+    with pytest.raises(ProtocolError, match=r"\$\.action"):
+        protocol.encode(RobotCommand(1, 1, "r1", 5, (0.0, 0.0), "run"))
+    with pytest.raises(ProtocolError, match=r"\$\.bodies\[1\]\.kind"):
+        protocol.encode(frame_with_kind("wall"))
     with pytest.raises(ProtocolError, match="duplicate body id"):
-        MocapFrame(1, 1, (MocapBody("r1", "robot", (0, 0)), MocapBody("r1", "target", (1, 1))))
-    with pytest.raises(ProtocolError, match="oversized|at most"):
         MocapFrame(
-            1, 1, tuple(MocapBody(f"b{i}", "obstacle", (0, 0)) for i in range(protocol.MAX_BODIES + 1))
+            1,
+            1,
+            (MocapBody("r1", "robot", (0, 0), None, True), MocapBody("r1", "target", (1, 1), None, True)),
         )
+    with pytest.raises(WireError) as info:
+        MocapFrame(
+            1,
+            1,
+            tuple(MocapBody(f"b{i}", "obstacle", (0, 0), None, True) for i in range(protocol.MAX_BODIES + 1)),
+        )
+    assert info.value.reason == "oversized"
+
+
+def frame_with_kind(kind: str) -> MocapFrame:
+    return MocapFrame(
+        1, 1, (MocapBody("r1", "robot", (0, 0), None, True), MocapBody("t1", kind, (1, 1), None, True))
+    )
+
+
+def test_errors_name_the_field_by_its_path():
+    err = reject(MocapFrame, mutated(frame(), lambda o: o["bodies"][2].update(kind="wall")))
+    assert "$.bodies[2].kind" in str(err)
+    err = reject(MissionState, mutated(state(), lambda o: o["robots"].update(r1="gone")))
+    assert "$.robots" in str(err)
+
+
+@pytest.mark.parametrize("bad", ["r/1", "r1\n", "", "-r", "x" * 65, "r 1"])
+def test_a_bad_body_id_is_refused_with_its_place(bad):
+    payload = mutated(frame(), lambda o: o["bodies"][1].update(id=bad))
+    assert "$.bodies[1].id" in str(reject(MocapFrame, payload))
+    if not bad.endswith("\n"):  # the schema's ECMA `$`, run by Python's re, lets a final newline through
+        schema = protocol.SCHEMAS[MocapFrame.SCHEMA_NAME]
+        assert not jsonschema.Draft202012Validator(schema).is_valid(json.loads(payload))
+
+
+def state() -> MissionState:
+    return MissionState(
+        1, T0, "m1", "RUNNING", "paper", 60.0, 1.5, False, False, {"r1": "t1"}, {"r1": "alive"}, 99.0, ""
+    )
 
 
 # --- Rejections ---------------------------------------------------------------------------------------------
@@ -201,9 +248,10 @@ def test_missing_version_is_rejected():
 
 
 def test_oversized_payload_is_rejected_before_parsing():
-    payload = b'{"v":1,"pad":"' + b"x" * protocol.MAX_PAYLOAD_BYTES + b'"}'
     for cls in protocol.MESSAGE_TYPES.values():
+        payload = b'{"v":1,"pad":"' + b"x" * protocol.size_limit(cls) + b'"}'
         reject(cls, payload, "oversized")
+    assert protocol.size_limit(MocapFrame) == protocol.MAX_PAYLOAD_BYTES
 
 
 def test_too_many_bodies_is_oversized():
@@ -307,9 +355,16 @@ def test_missing_or_unknown_field_is_rejected(msg):
     reject(type(msg), mutated(msg, lambda o: o.update(extra=0)))
 
 
-def test_duplicate_field_is_rejected():
+def test_a_duplicate_field_reads_last_wins_and_cannot_alter_a_signed_command():
     good = protocol.encode(command()).decode()
-    reject(RobotCommand, good.replace('"action":4', '"action":4,"action":0').encode())
+    assert (
+        protocol.decode_robot_command(good.replace('"action":4', '"action":4,"action":0').encode()).action
+        == 0
+    )
+    signed = protocol.sign_mission(mission(kind="stop"), KEY)
+    doubled = signed.replace(b'"kind":"stop"', b'"kind":"stop","kind":"start"')
+    assert protocol.decode_signed_mission(doubled).command.kind == "start"
+    assert auth_reason(verifier(), doubled) == "bad_mac"
 
 
 def test_a_message_of_another_type_is_rejected():
@@ -458,7 +513,7 @@ def test_rejected_commands_do_not_advance_the_sequence():
 
 
 def test_command_for_another_fleet_is_rejected():
-    other = MissionCommand(1, T0, "estop", "m", "lab2")
+    other = MissionCommand(1, T0, "estop", "m", "lab2", "ground", {})
     assert auth_reason(verifier(fleet=FLEET), protocol.sign_mission(other, KEY)) == "wrong_fleet"
     assert verifier().verify(protocol.sign_mission(other, KEY)) == other  # no fleet given: not checked
 
@@ -572,59 +627,14 @@ def test_action_range_matches_the_shared_spec():
     assert protocol.SCHEMAS[RobotCommand.SCHEMA_NAME]["properties"]["action"]["maximum"] == spec.N_ACTIONS - 1
 
 
-# --- The mocap frame's fast path (canonical key order) against the general one -------------------------------
+# --- Key order -----------------------------------------------------------------------------------------------
 
 
-def _general_frame(payload: bytes) -> protocol.MocapFrame:
-    return protocol.decode(protocol.MocapFrame, payload)
-
-
-def test_fast_frame_path_decodes_canonical_frames_as_the_general_path_does():
-    frame = protocol.MocapFrame(
-        7,
-        123,
-        (
-            protocol.MocapBody("r1", "robot", (0.1, -0.2), (0.3, 0.0)),
-            protocol.MocapBody("t1", "target", (1.0, 2.0), None, valid=False),
-        ),
-    )
-    payload = protocol.encode(frame)
-    assert protocol._fast_frame(payload) == frame  # canonical: the fast path takes it
-    assert protocol.decode_mocap_frame(payload) == _general_frame(payload) == frame
-    # Other key orders are valid JSON objects too: the general path takes them.
+def test_frames_in_any_key_order_decode_alike():
+    frame_ = frame()
+    payload = protocol.encode(frame_)
     obj = json.loads(payload)
     obj["bodies"] = [dict(reversed(list(b.items()))) for b in obj["bodies"]]
     shuffled = json.dumps(dict(reversed(list(obj.items())))).encode()
-    assert protocol._fast_frame(shuffled) is None
-    assert protocol.decode_mocap_frame(shuffled) == frame
-
-
-@pytest.mark.parametrize(
-    "edit",
-    [
-        lambda t: t.replace('"kind":"robot"', '"kind":"robot","kind":"target"'),  # duplicate field
-        lambda t: t.replace('"seq":7', '"seq":-7'),
-        lambda t: t.replace('"v":1', '"v":2'),
-        lambda t: t.replace('"id":"r1"', '"id":"r 1"'),
-        lambda t: t.replace("[0.1,-0.2]", "[0.1,NaN]"),
-        lambda t: t.replace("[0.1,-0.2]", '{"x":0.1,"y":-0.2}'),
-        lambda t: t.replace('"valid":true', '"valid":1'),
-        lambda t: t.replace('"id":"t1"', '"id":"r1"'),  # duplicate body id
-    ],
-)
-def test_fast_frame_path_rejects_what_the_general_path_rejects_with_its_words(edit):
-    frame = protocol.MocapFrame(
-        7,
-        123,
-        (
-            protocol.MocapBody("r1", "robot", (0.1, -0.2), (0.3, 0.0)),
-            protocol.MocapBody("t1", "target", (1.0, 2.0), None),
-        ),
-    )
-    bad = edit(protocol.encode(frame).decode()).encode()
-    assert bad != protocol.encode(frame)
-    with pytest.raises(protocol.WireError) as general:
-        _general_frame(bad)
-    with pytest.raises(protocol.WireError) as fast:
-        protocol.decode_mocap_frame(bad)
-    assert (fast.value.reason, str(fast.value)) == (general.value.reason, str(general.value))
+    assert shuffled != payload
+    assert protocol.decode_mocap_frame(shuffled) == protocol.decode_mocap_frame(payload) == frame_

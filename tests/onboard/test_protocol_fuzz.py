@@ -446,13 +446,16 @@ def random_json(rng: random.Random, depth: int = 0) -> object:
 TEMPLATES = {
     cls: protocol.to_obj(msg)
     for cls, msg in [
-        (MocapFrame, MocapFrame(1, 1, (MocapBody("r1", "robot", (0.0, 0.0)),))),
-        (RobotCommand, RobotCommand(1, 1, "r1", 0, (0.0, 0.0))),
-        (RobotStatus, RobotStatus(1, 1, "r1", "IDLE")),
-        (MissionCommand, MissionCommand(1, 1, "start", "m", "f")),
-        (SignedMission, SignedMission(MissionCommand(1, 1, "start", "m", "f"), "0" * 64)),
+        (MocapFrame, MocapFrame(1, 1, (MocapBody("r1", "robot", (0.0, 0.0), None, True),))),
+        (RobotCommand, RobotCommand(1, 1, "r1", 0, (0.0, 0.0), "run")),
+        (RobotStatus, RobotStatus(1, 1, "r1", "IDLE", None, None, None, 0, 0, 0, "")),
+        (MissionCommand, MissionCommand(1, 1, "start", "m", "f", "ground", {})),
+        (SignedMission, SignedMission(MissionCommand(1, 1, "start", "m", "f", "ground", {}), "0" * 64)),
         (RawMocapFrame, RawMocapFrame(1, 1, (RawBody("r1", (0.0, 0.0)),))),
-        (MissionState, MissionState(1, 1, "m", "RUNNING", "paper", 5.0, groups={"r1": "t1"})),
+        (
+            MissionState,
+            MissionState(1, 1, "m", "RUNNING", "paper", 5.0, None, False, False, {"r1": "t1"}, {}, None, ""),
+        ),
     ]
 }
 

@@ -14,9 +14,10 @@ import zenoh
 
 from onboard import keys, protocol
 from onboard.errors import ConfigError
-from onboard.protocol import MissionCommand, MissionVerifier, MocapBody, MocapFrame, RobotStatus
+from onboard.protocol import MissionCommand, MissionVerifier, MocapBody, MocapFrame
 from onboard.zsession import FORK_EXIT_CODE, ZenohSession, load_config, loopback_config, open_session
 from tests.conftest import free_port, wait_until
+from tests.messages import robot_status
 
 FLEET = "lab1"
 KEY = b"k" * 32
@@ -57,10 +58,10 @@ def frame() -> MocapFrame:
         seq=42,
         t_ns=1_700_000_000_123_456_789,
         bodies=(
-            MocapBody("r1", "robot", (0.25, -0.5), (0.1, 0.0)),
+            MocapBody("r1", "robot", (0.25, -0.5), (0.1, 0.0), valid=True),
             MocapBody("r2", "robot", (-1.0, 1.0), (0.0, -0.3), valid=False),
-            MocapBody("t0", "target", (0.0, 0.0), (0.05, 0.05)),
-            MocapBody("o0", "obstacle", (0.4, 0.4), None),
+            MocapBody("t0", "target", (0.0, 0.0), (0.05, 0.05), valid=True),
+            MocapBody("o0", "obstacle", (0.4, 0.4), None, valid=True),
         ),
     )
 
@@ -100,7 +101,7 @@ def test_status_wildcard_receives_every_robot(zenoh_pair):
     for n, rid in enumerate(("r1", "r2"), start=1):
         # Sent before the status on the same link, so it would have arrived first had the wildcard matched it.
         zenoh_pair.connector.put(keys.robot_cmd(FLEET, rid), b"not a status")
-        payload = protocol.encode(RobotStatus(seq=1, t_ns=5, robot_id=rid, state="IDLE"))
+        payload = protocol.encode(robot_status(seq=1, t_ns=5, robot_id=rid, state="IDLE"))
         assert publish_until_received(
             zenoh_pair.connector, keys.robot_status(FLEET, rid), payload, inbox, n=n
         )
@@ -220,7 +221,9 @@ def test_fork_after_session_exits_child_but_subprocess_still_works(repo_root):
 def test_mission_params_survive_the_wire_exactly(zenoh_pair):
     inbox = Inbox()
     zenoh_pair.listener.declare_subscriber(keys.mission(FLEET), inbox)
-    cmd = MissionCommand(7, 1, "start", "m-2", FLEET, params={"speed": 0.5, "n": 3, "name": "ring"})
+    cmd = MissionCommand(
+        7, 1, "start", "m-2", FLEET, params={"speed": 0.5, "n": 3, "name": "ring"}, sender="ground"
+    )
     payload = protocol.encode(cmd)
     assert publish_until_received(zenoh_pair.connector, keys.mission(FLEET), payload, inbox)
     got = protocol.decode_mission_command(inbox.snapshot()[0][1])
@@ -236,7 +239,7 @@ def test_clients_of_one_hub_peer_reach_each_other(zenoh_factory):
     ground = zenoh_factory(connect_ports=(hub_port,), mode="client")
     inbox = Inbox()
     ground.declare_subscriber(keys.all_status(FLEET), inbox)
-    payload = protocol.encode(RobotStatus(seq=1, t_ns=1, robot_id="r1", state="IDLE"))
+    payload = protocol.encode(robot_status(seq=1, t_ns=1, robot_id="r1", state="IDLE"))
     assert publish_until_received(robot, keys.robot_status(FLEET, "r1"), payload, inbox)
 
 

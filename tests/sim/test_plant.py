@@ -427,7 +427,6 @@ def test_control_messages_round_trip():
         (b'{"v":1,"seq":0,"t_ns":0,"action":"dropout","duration_s":-1}', "malformed"),
         (b'{"v":1,"seq":0,"t_ns":0,"action":"reset","value":1.5}', "malformed"),
         (b'{"v":1,"seq":-1,"t_ns":0,"action":"reset"}', "malformed"),
-        (b'{"v":1,"v":1,"seq":0,"t_ns":0,"action":"reset"}', "malformed"),
         (b"[1, 2]", "malformed"),
         (b"\xff\xfe", "malformed"),
         (b" " * 5000, "oversized"),

@@ -17,9 +17,10 @@ import zenoh
 from onboard import keys, protocol
 from onboard.clock import ScaledClock
 from onboard.errors import ConfigError
-from onboard.protocol import MissionState, RobotCommand
+from onboard.protocol import RobotCommand
 from sim.plant import PlantControl, decode_truth, encode_control
 from tests.conftest import REPO_ROOT, free_port, wait_until
+from tests.messages import mission_state
 
 FLEET = "demo"  # deploy/fleet.yaml
 # Clear of each other, of r1's path along y = 0 and of the obstacles at (0.4, 0.3) and (-0.5, -0.4).
@@ -148,7 +149,10 @@ def test_a_command_moves_its_robot_in_the_raw_mocap_and_others_stay(plant):
 def test_control_topic_occludes_bad_commands_are_counted_and_targets_wait_for_the_mission(plant):
     s = plant.session
     s.put(keys.robot_cmd(FLEET, "r2"), b"not json")
-    s.put(keys.robot_cmd(FLEET, "r2"), protocol.encode(RobotCommand(0, time.time_ns(), "r3", 0, (0.1, 0.0))))
+    s.put(
+        keys.robot_cmd(FLEET, "r2"),
+        protocol.encode(RobotCommand(0, time.time_ns(), "r3", 0, (0.1, 0.0), mode="run")),
+    )
     s.put(keys.plant_control(FLEET), b'{"v":1,"seq":0,"t_ns":0,"action":"explode"}')
     s.put(keys.plant_control(FLEET), encode_control(PlantControl(1, time.time_ns(), "occlude", "r4", 0.5)))
 
@@ -165,7 +169,7 @@ def test_control_topic_occludes_bad_commands_are_counted_and_targets_wait_for_th
     # The targets wait at their start until the mission runs, then flee.
     t1 = plant.position("t1")
     assert t1 == pytest.approx(START["t1"], abs=1e-9)
-    state = MissionState(0, time.time_ns(), "m1", "RUNNING", "paper", 5.0)
+    state = mission_state(0, time.time_ns(), "m1", "RUNNING", "paper", 5.0)
     s.put(keys.mission_state(FLEET), protocol.encode(state))
     assert wait_until(lambda: abs(plant.position("t1")[1] - START["t1"][1]) > 0.05, timeout_s=3.0)
     assert plant.truths[-1]["targets_active"] and plant.truths[-1]["mission_state"] == "RUNNING"
