@@ -40,15 +40,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from onboard.clock import Clock
-from onboard.protocol import MissionCommand, MissionSigner, MissionState, MocapFrame
+from onboard.protocol import MISSION_TERMINAL_STATES, MissionCommand, MissionSigner, MissionState, MocapFrame
+from onboard.spec import STALE_FRAME_PERIODS  # frames older than this many policy periods show no success
 from sim.task import Assigner, success
 
 if TYPE_CHECKING:
     from onboard.config import MissionConfig
 
 ACTIVE = ("ARMED", "RUNNING")
-TERMINAL = ("SUCCEEDED", "ABORTED", "TIMED_OUT")
-STALE_FRAME_PERIODS = 3  # a frame older than 3 policy periods cannot show success (DESIGN section 4)
+TERMINAL = MISSION_TERMINAL_STATES
 
 # (level: info | warning | error, message, whether it reports a state transition)
 EventSink = Callable[[str, str, bool], None]

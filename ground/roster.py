@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 
 ROBOT_ROLE = "robot"  # agents declare keys.alive(fleet, ROBOT_ROLE, robot_id)
 DEFAULT_STATUS_PERIOD_S = 0.5  # agents publish status at 2 Hz or more (issue 5)
-STALE_PERIODS = 3
+STALE_STATUS_PERIODS = 3  # no status for this many status periods: stale (it counts statuses, not frame ages)
 # Agents also publish a status at once on every state change (on top of their periodic one), so a mission
 # start gives bursts milliseconds apart: intervals shorter than this are not a status period and are not
 # averaged in (a period measured from them made every robot "stale" a few ms after a burst).
@@ -142,7 +142,7 @@ class Roster:
             health, reason = "lost", "never heard"
         elif age > lost_after:
             health, reason = "lost", f"nothing heard for {age:.1f} s"
-        elif age > STALE_PERIODS * period:
+        elif age > STALE_STATUS_PERIODS * period:
             health, reason = "stale", f"no status for {age:.1f} s"
         else:
             health, reason = "alive", ""

@@ -2,10 +2,12 @@
 
 Data path of each policy tick (10 Hz, the training step dt = 0.1 s, on the run's clock):
 
-    newest MocapFrame -> observation (`onboard.observation.build_observation`, the trainer's own function)
-    -> ONNX actor (`onboard.model.PolicyModel`, one intra-op thread, session made once) -> discrete action
-    -> velocity setpoint by the training dynamics (`onboard.spec.velocity_setpoint`)
-    -> safety layer (`onboard.safety`) -> RobotCommand on meca/<fleet>/robot/<id>/cmd
+    newest MocapFrame -> this robot's WorldView (`FrameReader`) -> `onboard.controller.Controller.step`:
+      observation (`onboard.observation.build_observation`, the trainer's own function)
+      -> ONNX actor (`onboard.model.PolicyModel`, one intra-op thread, session made once) -> discrete action
+      -> velocity setpoint by the training dynamics (`onboard.spec.velocity_setpoint`)
+      -> safety layer (`onboard.safety`)
+    -> RobotCommand on meca/<fleet>/robot/<id>/cmd
 
 Commands go out at the policy rate, 10 Hz, in every state: the policy's setpoint in RUNNING (mode run), zero
 velocity otherwise (mode hold in IDLE, ARMED and HOLD, stop in STOPPED, estop in ESTOP; `onboard.state`). An
@@ -32,8 +34,8 @@ loop wakes when the newest frame or heartbeat is about to expire and, in RUNNING
 command and a status go out) rather than at the next tick; and a frame that arrives after its predecessor
 had gone stale holds too (the callback notes the gap), so a gap in the mocap just longer than the limit is
 never missed, whether it falls between two ticks or the loop wakes late:
-- mocap age > 3 policy periods; the age is max(now - frame t_ns, now - receive time), so a skewed clock on
-  either side reads as stale rather than fresh;
+- mocap age > `spec.STALE_FRAME_PERIODS` (3) policy periods; the age is max(now - frame t_ns, now - receive
+  time), so a skewed clock on either side reads as stale rather than fresh;
 - the robot's own body missing from the newest frame or marked invalid;
 - no authentic mission command for the mission's heartbeat.timeout_s.
 
@@ -52,7 +54,6 @@ import os
 import signal
 import sys
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -72,15 +73,14 @@ from onboard.config import (
     load_fleet,
     load_mission,
 )
+from onboard.controller import Controller, WorldView
 from onboard.errors import ConfigError, ProtocolError
 from onboard.model import PolicyModel
-from onboard.observation import build_observation
 from onboard.protocol import AuthError, MissionCommand, MissionVerifier, MocapFrame, RobotCommand, RobotStatus
-from onboard.safety import KIND_CODES, Neighbors, SafetyLayer, SafetyLimits
+from onboard.safety import KIND_CODES, Neighbors
 from onboard.zsession import ZenohSession, load_config
 
 ALIVE_ROLE = "robot"  # liveliness role of agents: meca/<fleet>/alive/robot/<id>
-STALE_PERIODS = 3  # mocap older than this many policy periods puts the agent in HOLD (DESIGN section 4)
 STATUS_PERIOD_S = 0.2  # status heartbeat period [s of clock time]: 5 Hz
 LATENCY_WINDOW = 1024  # inference latencies kept for the status percentiles [ticks]
 MAX_DIFF_GAP_S = 0.5  # finite-difference velocities only across frames closer than this [s]
@@ -187,46 +187,6 @@ class VelocityEstimator:
             if b.valid:
                 self._last[b.id] = (frame.t_ns, b.position_m)
         return out
-
-
-@dataclass(frozen=True)
-class WorldView:
-    """What one robot sees in one frame, as arrays [m], [m/s] (world frame), ready for the observation."""
-
-    ego_p: np.ndarray
-    ego_v: np.ndarray
-    robot_pos: np.ndarray
-    robot_vel: np.ndarray
-    robot_valid: np.ndarray
-    target_pos: np.ndarray
-    target_vel: np.ndarray
-    target_valid: np.ndarray
-    obstacle_pos: np.ndarray
-    obstacle_valid: np.ndarray
-    neighbors: Neighbors  # valid bodies other than the robot, with radii, for the collision shield
-
-    def pads(self, model_pads: dict[str, int]) -> tuple[int, int, int]:
-        """The model's pads, raised where the frame has more entities (a model runs with any larger pad)."""
-        return (
-            max(model_pads["robots"], len(self.robot_pos)),
-            max(model_pads["targets"], len(self.target_pos)),
-            max(model_pads["obstacles"], len(self.obstacle_pos)),
-        )
-
-    def observation(self, pads: tuple[int, int, int]) -> dict[str, np.ndarray]:
-        return build_observation(
-            self.ego_p,
-            self.ego_v,
-            self.robot_pos,
-            self.robot_vel,
-            self.robot_valid,
-            self.target_pos,
-            self.target_vel,
-            self.target_valid,
-            self.obstacle_pos,
-            self.obstacle_valid,
-            pads,
-        )
 
 
 def _arrays(rows: list[tuple[float, float]]) -> np.ndarray:
@@ -345,11 +305,13 @@ class Agent:
         self.zenoh_config = load_config(zenoh_path)
 
         self.verifier = MissionVerifier(key, clock=self.clock.now_ns, fleet=self.fleet.fleet)
-        self.safety = SafetyLayer(SafetyLimits.from_config(self.mission, self.robot))
+        self.controller = Controller.from_config(
+            self.model, self.mission, self.robot, self.clock.now_ns, tick_on_frame=options.tick_on_frame
+        )
         self.reader = FrameReader(self.robot, self.fleet, self.mission)
         self.machine = state.StateMachine()
         self.period_ns = round(self.mission.policy_period_s * 1e9)
-        self.stale_ns = STALE_PERIODS * self.period_ns
+        self.stale_ns = spec.STALE_FRAME_PERIODS * self.period_ns
         self.heartbeat_timeout_ns = round(self.mission.heartbeat.timeout_s * 1e9)
         self.status_period_ns = round(options.status_period_s * 1e9)
 
@@ -369,28 +331,17 @@ class Agent:
         self._said_estimated = False
         self._last_heartbeat_ns: int | None = None
         self._stale_gap_ns: int | None = None  # set by the mocap callback: a frame came after a stale gap
-        self._last_cmd_ns: int | None = None
         self._tick_now = False  # run a tick at the next loop pass and re-phase the 10 Hz clock to it
         self._cmd_seq = 0
         self._status_seq = 0
         self._cmd_pub: zenoh.Publisher | None = None
         self._status_pub: zenoh.Publisher | None = None
         self._previous_handlers: dict[int, Any] = {}
-        self._warm_up()
+        self.controller.warm_up()  # a few inferences, so the first real tick is not the slow one
 
     @property
     def robot_id(self) -> str:
         return self.robot.id
-
-    def _warm_up(self) -> None:
-        """A few inferences on an empty observation, so the first real tick is not the slow one."""
-        pads = (self.model_pads["robots"], self.model_pads["targets"], self.model_pads["obstacles"])
-        empty = np.zeros((0, 2))
-        obs = build_observation(
-            np.zeros(2), np.zeros(2), empty, empty, None, empty, empty, None, empty, None, pads
-        )
-        for _ in range(5):
-            self.model.act(obs)
 
     # --- zenoh callbacks: decode / verify, hand over, return (never block, never call zenoh) ---------------
 
@@ -646,32 +597,19 @@ class Agent:
             self._send_zero(self.clock.now_ns(), self.machine.mode)
 
     def _send_policy(self, view: WorldView, frame_t_ns: int) -> None:
-        obs = view.observation(view.pads(self.model_pads))
-        t0 = time.perf_counter_ns()  # compute time, not mission time: a monotonic wall clock on purpose
-        action, _ = self.model.act(obs)
-        self._inference.add((time.perf_counter_ns() - t0) * 1e-3)
-        v_policy = spec.velocity_setpoint(view.ego_v, action)
-        now = self.clock.now_ns()
-        dt_s = None
-        if self.options.tick_on_frame and self._last_cmd_ns is not None:
-            # Commands follow the frames: limit the acceleration over the time they are apart.
-            dt_s = min(max((now - self._last_cmd_ns) * 1e-9, 1e-3), self.mission.policy_period_s)
-        # The shield looks ahead by the frame's age (capture -> now; never negative on a skewed clock).
-        age_s = min(max((now - frame_t_ns) * 1e-9, 0.0), self.stale_ns * 1e-9)
-        safe = self.safety.apply(
-            v_policy, view.ego_p, view.neighbors, dt_s=dt_s, v_self_mps=view.ego_v, frame_age_s=age_s
-        )
-        self._publish_cmd(RobotCommand(self._cmd_seq, now, self.robot.id, action, safe.velocity_mps, "run"))
+        step = self.controller.step(view, frame_t_ns)
+        self._inference.add(step.inference_us)
+        now, action = step.t_ns, step.action
+        self._publish_cmd(RobotCommand(self._cmd_seq, now, self.robot.id, action, step.velocity_mps, "run"))
 
     def _send_zero(self, now: int, mode: str) -> None:
-        self.safety.hold()
+        self.controller.hold(now)
         self._publish_cmd(RobotCommand(self._cmd_seq, now, self.robot.id, 0, (0.0, 0.0), mode))
 
     def _publish_cmd(self, cmd: RobotCommand) -> None:
         assert self._cmd_pub is not None
         self._cmd_pub.put(protocol.encode(cmd))
         self._cmd_seq += 1
-        self._last_cmd_ns = cmd.t_ns
 
     def status(self, now: int) -> RobotStatus:
         """The status heartbeat as of clock time now [ns]."""

@@ -22,12 +22,13 @@ import subprocess
 import sys
 import tempfile
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from onboard import keys, protocol, spec
+from onboard import keys, protocol
 from onboard.agent import ALIVE_ROLE, LATENCY_WINDOW
 from onboard.clock import RealClock
 from onboard.config import check_compatible, fleet_key, load_fleet, load_mission
@@ -94,6 +95,7 @@ def synthetic_frame(
                 "robot",
                 (0.6 * math.cos(a), 0.6 * math.sin(a)),
                 (-0.18 * math.sin(a), 0.18 * math.cos(a)),
+                True,
             )
         )
     for k, tid in enumerate(target_ids):
@@ -105,10 +107,11 @@ def synthetic_frame(
                 "target",
                 (cx + 0.1 * math.cos(a), 0.1 * math.sin(a)),
                 (-0.05 * math.sin(a), 0.05 * math.cos(a)),
+                True,
             )
         )
     for oid, position in obstacles:
-        bodies.append(MocapBody(oid, "obstacle", position, None))
+        bodies.append(MocapBody(oid, "obstacle", position, None, True))
     return MocapFrame(seq, t_ns, tuple(bodies))
 
 
@@ -151,12 +154,16 @@ def run_bench(
     duration_s: float = 5.0,
     warmup_s: float = 1.0,
     agent_cpus: tuple[int, ...] | None = None,
+    decoder_baseline: str | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark; returns {"latency_us": {"p50", "p99"}, "inference_us": {"p50", "p99"}, "frames": n,
     ...} (n: measured frames that got their command). Raises MecaError when the agent does not come up.
 
     agent_cpus: the agent runs with `--cpus` these, and this process moves to the other CPUs (if any) for
-    the run; the in-process measurements that follow (isolated inference, tick stages) use the agent's."""
+    the run; the in-process measurements that follow (isolated inference, tick stages) use the agent's.
+    decoder_baseline: a git revision whose mocap frame decoder is timed beside this one in the tick stages
+    (`decode_baseline`; see decoder_at_revision)."""
+    baseline = None if decoder_baseline is None else decoder_at_revision(decoder_baseline)
     own_cpus = os.sched_getaffinity(0)
     try:
         return _run_bench(
@@ -170,6 +177,8 @@ def run_bench(
             warmup_s,
             agent_cpus,
             own_cpus,
+            baseline,
+            decoder_baseline,
         )
     finally:
         os.sched_setaffinity(0, own_cpus)  # this process's own mask back (also after an error)
@@ -186,6 +195,8 @@ def _run_bench(
     warmup_s: float,
     agent_cpus: tuple[int, ...] | None,
     own_cpus: set[int],
+    baseline: Callable[[bytes], Any] | None,
+    baseline_rev: str | None,
 ) -> dict[str, Any]:
     clock = RealClock()
     fleet, mission = load_fleet(fleet_path), load_mission(mission_path)
@@ -264,46 +275,103 @@ def _run_bench(
     result["inference_isolated_us"] = isolated_inference(
         mission.model if model_path is None else model_path, 1.0 / rate_hz
     )
-    result["tick_stages_us"] = tick_stages(
-        fleet, mission, robot_id, mission.model if model_path is None else model_path, manifest_path
+    result["tick_stages_us"] = stages = tick_stages(
+        fleet,
+        mission,
+        robot_id,
+        mission.model if model_path is None else model_path,
+        manifest_path,
+        baseline_decode=baseline,
     )
+    if baseline is not None:
+        result["decoder_baseline"] = {
+            "rev": baseline_rev,
+            "speedup_p50": stages["decode_baseline"]["p50"] / stages["decode"]["p50"],
+        }
     return result
 
 
-TICK_STAGES = ("decode", "velocities", "read", "observation", "inference", "setpoint", "safety", "encode")
+def decoder_at_revision(rev: str) -> Callable[[bytes], Any]:
+    """`decode_mocap_frame` of onboard/protocol.py as it is at git revision `rev` of this checkout, loaded into
+    a module of its own, so that a benchmark can time an earlier decoder beside today's on the same frames
+    (MecaError without git or with an unknown revision)."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(
+            ["git", "-C", str(root), "show", f"{rev}:onboard/protocol.py"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=30,
+        ).stdout
+    except (OSError, subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
+        raise MecaError(
+            f"--decoder-baseline {rev}: cannot read onboard/protocol.py at that revision ({exc})"
+        ) from None
+    name = f"_meca_protocol_at_{abs(hash(rev))}"
+    module = importlib.util.module_from_spec(importlib.util.spec_from_loader(name, loader=None))
+    sys.modules[name] = module  # dataclasses look their module up there
+    exec(compile(src, f"{rev}:onboard/protocol.py", "exec"), module.__dict__)  # noqa: S102 - our own file
+    decode = getattr(module, "decode_mocap_frame", None)
+    if decode is None:
+        raise MecaError(f"--decoder-baseline {rev}: onboard/protocol.py there has no decode_mocap_frame")
+    return decode
+
+
+# controller: the control step (`Controller.step`) less its actor call; inference: that call
+TICK_STAGES = ("decode", "velocities", "read", "controller", "inference", "encode")
 
 
 def tick_stages(
-    fleet, mission, robot_id: str, model_path: Path, manifest_path: Path | None, calls: int = 300
+    fleet,
+    mission,
+    robot_id: str,
+    model_path: Path,
+    manifest_path: Path | None,
+    calls: int = 300,
+    baseline_decode: Callable[[bytes], Any] | None = None,
 ) -> dict[str, dict]:
     """Where one agent tick's compute goes, in this process, back to back: the agent's own steps on frames
-    of every fleet body (random positions and velocities), each timed: decode the frame, estimate velocities,
-    split it into the robot's view, build the observation, run the actor, turn the action into a velocity
-    setpoint, the safety layer, encode the command. `total` is their sum per tick."""
+    of every fleet body (random positions and velocities, 10 ms apart), each timed: decode the frame,
+    estimate velocities, split it into the robot's view, the agent's control step (`controller`: observation,
+    velocity setpoint and safety layer; `inference`: its actor call, as the step measures it), encode the
+    command. The step runs as the bench's agent runs it (tick on frame), on frames 2 ms old. `total` is the
+    sum per tick. baseline_decode: another decoder, timed on the same payloads just before (`decode_baseline`,
+    outside the total)."""
     import time
 
     from onboard.agent import FrameReader, VelocityEstimator
+    from onboard.controller import Controller
     from onboard.model import PolicyModel
     from onboard.protocol import RobotCommand
-    from onboard.safety import SafetyLayer, SafetyLimits
 
     robot = fleet.robot(robot_id)
     model = PolicyModel(model_path, manifest_path)
     reader, velocities = FrameReader(robot, fleet, mission), VelocityEstimator()
-    safety = SafetyLayer(SafetyLimits.from_config(mission, robot))
+    now_ns = [0]  # the clock the step reads: each frame's capture time + 2 ms
+    controller = Controller.from_config(model, mission, robot, clock=lambda: now_ns[0], tick_on_frame=True)
     rng = np.random.default_rng(0)
     movers = [(r.id, "robot") for r in fleet.enabled_robots] + [(t.id, "target") for t in mission.targets]
     payloads = []
     for seq in range(calls + 50):
         bodies = [
-            MocapBody(i, kind, tuple(rng.uniform(-1.0, 1.0, 2)), tuple(rng.uniform(-0.5, 0.5, 2)))
+            MocapBody(i, kind, tuple(rng.uniform(-1.0, 1.0, 2)), tuple(rng.uniform(-0.5, 0.5, 2)), True)
             for i, kind in movers
         ]
-        bodies += [MocapBody(o.id, "obstacle", tuple(o.position_m), (0.0, 0.0)) for o in mission.obstacles]
+        bodies += [
+            MocapBody(o.id, "obstacle", tuple(o.position_m), (0.0, 0.0), True) for o in mission.obstacles
+        ]
         payloads.append(protocol.encode(MocapFrame(seq, 1_000_000 + seq * 10_000_000, tuple(bodies))))
     times = np.zeros((len(payloads), len(TICK_STAGES)))
+    baseline_us = np.zeros(len(payloads))
     clock = time.perf_counter_ns
     for n, payload in enumerate(payloads):
+        if baseline_decode is not None:
+            t0 = clock()
+            baseline_decode(payload)
+            baseline_us[n] = (clock() - t0) * 1e-3
         t = [clock()]
         frame = protocol.decode_mocap_frame(payload)
         t.append(clock())
@@ -311,20 +379,18 @@ def tick_stages(
         t.append(clock())
         view, _ = reader.read(frame, vel)
         t.append(clock())
-        obs = view.observation(view.pads(model.pads))
+        now_ns[0] = frame.t_ns + 2_000_000
+        step = controller.step(view, frame.t_ns)
         t.append(clock())
-        action, _ = model.act(obs)
+        protocol.encode(RobotCommand(n, step.t_ns, robot.id, step.action, step.velocity_mps, "run"))
         t.append(clock())
-        v = spec.velocity_setpoint(view.ego_v, action)
-        t.append(clock())
-        safe = safety.apply(v, view.ego_p, view.neighbors, v_self_mps=view.ego_v, frame_age_s=0.002)
-        t.append(clock())
-        protocol.encode(RobotCommand(n, frame.t_ns, robot.id, action, safe.velocity_mps, "run"))
-        t.append(clock())
-        times[n] = np.diff(t) * 1e-3
+        stages = np.diff(t) * 1e-3
+        times[n] = (*stages[:3], stages[3] - step.inference_us, step.inference_us, stages[4])
     times = times[50:]  # warm-up
     out = {name: _percentiles(times[:, i]) for i, name in enumerate(TICK_STAGES)}
     out["total"] = _percentiles(times.sum(axis=1))
+    if baseline_decode is not None:
+        out["decode_baseline"] = _percentiles(baseline_us[50:])
     return out
 
 
@@ -482,6 +548,14 @@ def format_table(result: dict[str, Any]) -> str:
     if stages:
         rows.append(("one tick's compute, alone", stages["total"]["p50"], stages["total"]["p99"]))
         rows += [(f"  {name}", stages[name]["p50"], stages[name]["p99"]) for name in TICK_STAGES]
+        if "decode_baseline" in stages:
+            base = result["decoder_baseline"]
+            rows.append(
+                (
+                    f"  decode at {base['rev']} ({base['speedup_p50']:.1f}x)",
+                    *stages["decode_baseline"].values(),
+                )
+            )
     lines = [f"  {'':26}{'p50 [us]':>10}{'p99 [us]':>10}"]
     for name, p50, p99 in rows:
         lines.append(f"  {name:26}{_fmt(p50):>10}{_fmt(p99):>10}")

@@ -256,6 +256,12 @@ def register_bench(
         help="run the agent with `--cpus LIST` and keep this process (the mocap publisher) off those CPUs\n"
         "where others are left (default: no pinning)",
     )
+    bench.add_argument(
+        "--decoder-baseline",
+        metavar="REV",
+        help="also time the mocap frame decoder of git revision REV of this checkout on the same frames\n"
+        "(e.g. HEAD~1), beside today's: tick_stages_us.decode_baseline and decoder_baseline.speedup_p50",
+    )
     bench.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     bench.set_defaults(func=_bench_onboard)
 
@@ -276,6 +282,7 @@ def _bench_onboard(args: argparse.Namespace) -> int:
         duration_s=args.duration_s,
         warmup_s=max(0.0, args.warmup_s),
         agent_cpus=args.agent_cpus,
+        decoder_baseline=args.decoder_baseline,
     )
     print(json.dumps(result) if args.json else format_table(result))
     return 0

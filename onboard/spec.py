@@ -19,6 +19,11 @@ CONTACT_MARGIN = 1e-3  # MPE soft contact margin [m]
 MASS_KG = 1.0
 ROBOT_MAX_SPEED_MPS = 1.0
 
+# --- Freshness of mocap frames (the robots' watchdog and the ground's success judge) ------------------------
+# A frame older than this many policy periods is stale: an agent in RUNNING holds, the ground station judges
+# no success on it, and the shield's look-ahead by the frame's age is capped there.
+STALE_FRAME_PERIODS = 3
+
 # --- Geometry and task (paper II, III-C, IV-A, IV-B) ----------------------------------------------------------
 ROBOT_RADIUS_M = 0.05
 TARGET_RADIUS_M = 0.05

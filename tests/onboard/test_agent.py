@@ -22,10 +22,18 @@ import zenoh
 
 from onboard import keys, protocol, spec
 from onboard.agent import ALIVE_ROLE, FrameReader, LatencyWindow, LatestSlot, VelocityEstimator
-from onboard.bench_onboard import TICK_STAGES, agent_zenoh_config, format_table, match_commands, run_bench
+from onboard.bench_onboard import (
+    TICK_STAGES,
+    agent_zenoh_config,
+    decoder_at_revision,
+    format_table,
+    match_commands,
+    run_bench,
+)
 from onboard.clock import Clock, RealClock, ScaledClock
 from onboard.commands import cpu_list
 from onboard.config import load_fleet, load_mission
+from onboard.errors import MecaError
 from onboard.model import PolicyModel, file_sha256
 from onboard.observation import build_observation
 from onboard.protocol import MissionSigner, MocapBody, MocapFrame, RobotCommand, RobotStatus
@@ -134,14 +142,14 @@ class Inbox:
 def frame(seq: int, t_ns: int, *, ego_valid: bool = True) -> MocapFrame:
     """r1 at the origin, the other robots, both targets and both obstacles of the deploy files nearby."""
     robots = [MocapBody("r1", "robot", (0.0, 0.0), (0.0, 0.0), valid=ego_valid)]
-    robots += [MocapBody(f"r{i}", "robot", (0.5 * (i - 3), 0.8), (0.0, 0.0)) for i in range(2, 7)]
+    robots += [MocapBody(f"r{i}", "robot", (0.5 * (i - 3), 0.8), (0.0, 0.0), valid=True) for i in range(2, 7)]
     targets = [
-        MocapBody("t1", "target", (0.6, -0.5), (0.0, 0.0)),
-        MocapBody("t2", "target", (-0.6, -0.5), (0.0, 0.0)),
+        MocapBody("t1", "target", (0.6, -0.5), (0.0, 0.0), valid=True),
+        MocapBody("t2", "target", (-0.6, -0.5), (0.0, 0.0), valid=True),
     ]
     obstacles = [
-        MocapBody("o1", "obstacle", (0.4, 0.3), None),
-        MocapBody("o2", "obstacle", (-0.5, -0.4), None),
+        MocapBody("o1", "obstacle", (0.4, 0.3), None, valid=True),
+        MocapBody("o2", "obstacle", (-0.5, -0.4), None, valid=True),
     ]
     return MocapFrame(seq, t_ns, tuple(robots + targets + obstacles))
 
@@ -604,8 +612,16 @@ def test_bench_onboard_measures_latency_and_inference_of_a_real_agent(model: Mod
     monkeypatch.setenv("MECA_FLEET_KEY", KEY_HEX)
     own = os.sched_getaffinity(0)
     pin = (max(own),)  # the agent pinned to one CPU, this process on the others (as --agent-cpus does)
+    git = (REPO_ROOT / ".git").exists()
     result = run_bench(
-        FLEET_FILE, MISSION_FILE, model.path, model.manifest, duration_s=1.0, warmup_s=0.5, agent_cpus=pin
+        FLEET_FILE,
+        MISSION_FILE,
+        model.path,
+        model.manifest,
+        duration_s=1.0,
+        warmup_s=0.5,
+        agent_cpus=pin,
+        decoder_baseline="HEAD" if git else None,  # the committed decoder timed beside the working tree's
     )
     assert os.sched_getaffinity(0) == own and result["agent_cpus"] == list(pin)
     json.dumps(result)
@@ -626,10 +642,18 @@ def test_bench_onboard_measures_latency_and_inference_of_a_real_agent(model: Mod
     for k in ("back_to_back", "every_period"):
         assert 0 < iso[k]["p50"] <= iso[k]["p99"] < 50_000
     stages = result["tick_stages_us"]  # one tick's compute, stage by stage
+    if git:
+        assert result["decoder_baseline"]["rev"] == "HEAD" and result["decoder_baseline"]["speedup_p50"] > 0
+        assert stages.pop("decode_baseline")["p50"] > 0
     assert set(stages) == {*TICK_STAGES, "total"}
     assert all(0 < stages[k]["p50"] <= stages[k]["p99"] for k in stages)
     assert stages["total"]["p50"] >= max(stages[k]["p50"] for k in TICK_STAGES)
     assert "one tick's compute" in format_table(result)
+
+
+def test_a_decoder_baseline_of_an_unknown_revision_is_one_clear_error():
+    with pytest.raises(MecaError, match="no-such-revision"):
+        decoder_at_revision("no-such-revision")
 
 
 def test_bench_matches_each_command_to_the_newest_frame_published_before_it():
@@ -674,12 +698,18 @@ def test_velocity_comes_from_the_frame_or_a_finite_difference_of_positions():
     a = MocapFrame(
         1,
         1_000_000_000,
-        (MocapBody("r1", "robot", (0.0, 0.0), None), MocapBody("t1", "target", (1.0, 1.0), (0.2, 0.0))),
+        (
+            MocapBody("r1", "robot", (0.0, 0.0), None, valid=True),
+            MocapBody("t1", "target", (1.0, 1.0), (0.2, 0.0), valid=True),
+        ),
     )
     b = MocapFrame(
         2,
         1_100_000_000,
-        (MocapBody("r1", "robot", (0.05, -0.02), None), MocapBody("t1", "target", (1.0, 1.0), (0.2, 0.0))),
+        (
+            MocapBody("r1", "robot", (0.05, -0.02), None, valid=True),
+            MocapBody("t1", "target", (1.0, 1.0), (0.2, 0.0), valid=True),
+        ),
     )
     assert est.update(a) == {"r1": (0.0, 0.0), "t1": (0.2, 0.0)}  # no history yet: 0
     assert est.estimated == {"r1"}
@@ -690,14 +720,18 @@ def test_velocity_comes_from_the_frame_or_a_finite_difference_of_positions():
 def test_frame_reader_builds_the_trainers_observation_with_masks_and_raised_pads():
     fleet, mission = load_fleet(FLEET_FILE), load_mission(MISSION_FILE)
     reader = FrameReader(fleet.robot("r1"), fleet, mission)
-    bodies = [MocapBody("r1", "robot", (0.1, 0.2), (0.3, 0.0))]
-    bodies += [MocapBody(f"r{i}", "robot", (0.1 * i, 0.0), (0.0, 0.1)) for i in range(2, 9)]  # 7 others
+    bodies = [MocapBody("r1", "robot", (0.1, 0.2), (0.3, 0.0), valid=True)]
+    bodies += [
+        MocapBody(f"r{i}", "robot", (0.1 * i, 0.0), (0.0, 0.1), valid=True) for i in range(2, 9)
+    ]  # 7 others
     bodies += [MocapBody("r9", "robot", (0.0, 0.5), (0.0, 0.0), valid=False)]
     bodies += [
-        MocapBody("t1", "target", (0.5, 0.5), (0.1, 0.1)),
-        MocapBody("t2", "target", (-3.0, 0.0), (0, 0)),
+        MocapBody("t1", "target", (0.5, 0.5), (0.1, 0.1), valid=True),
+        MocapBody("t2", "target", (-3.0, 0.0), (0, 0), valid=True),
     ]
-    bodies += [MocapBody("o1", "obstacle", (0.4, 0.3), None)]  # o2 is missing: taken from mission.yaml
+    bodies += [
+        MocapBody("o1", "obstacle", (0.4, 0.3), None, valid=True)
+    ]  # o2 is missing: taken from mission.yaml
     f = MocapFrame(1, 1, tuple(bodies))
     velocities = VelocityEstimator().update(f)
     view, why = reader.read(f, velocities)
@@ -728,7 +762,7 @@ def test_frame_reader_builds_the_trainers_observation_with_masks_and_raised_pads
 def test_frame_reader_refuses_frames_without_a_valid_own_body():
     fleet, mission = load_fleet(FLEET_FILE), load_mission(MISSION_FILE)
     reader = FrameReader(fleet.robot("r1"), fleet, mission)
-    missing = MocapFrame(1, 1, (MocapBody("r2", "robot", (0.0, 0.0)),))
-    lost = MocapFrame(1, 1, (MocapBody("r1", "robot", (0.0, 0.0), valid=False),))
+    missing = MocapFrame(1, 1, (MocapBody("r2", "robot", (0.0, 0.0), velocity_mps=None, valid=True),))
+    lost = MocapFrame(1, 1, (MocapBody("r1", "robot", (0.0, 0.0), valid=False, velocity_mps=None),))
     assert reader.read(missing, {})[0] is None and "not in the mocap frame" in reader.read(missing, {})[1]
     assert reader.read(lost, {})[0] is None and "invalid" in reader.read(lost, {})[1]

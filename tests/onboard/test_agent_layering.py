@@ -10,8 +10,17 @@ import sys
 from tests.conftest import REPO_ROOT
 from tests.test_layering import import_with_blocked, imports_in, root
 
-AGENT_MODULES = ("onboard.agent", "onboard.state", "onboard.safety", "onboard.bench_onboard")
-ONBOARD_EXTRA = {"numpy", "onnxruntime", "zenoh", "yaml", "onboard"}
+AGENT_MODULES = (
+    "onboard.agent",
+    "onboard.controller",
+    "onboard.state",
+    "onboard.safety",
+    "onboard.bench_onboard",
+    "onboard.messages",
+    "onboard.auth",
+    "onboard.protocol",
+)
+ONBOARD_EXTRA = {"numpy", "onnxruntime", "zenoh", "yaml", "msgspec", "onboard"}
 
 
 def test_agent_modules_import_with_torch_pymunk_scipy_and_onnx_absent():
