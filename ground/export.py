@@ -8,7 +8,7 @@ field of the JSON object, nested names joined with `.`: `{"velocity_mps": [0.1, 
 mocap frame gives `bodies.r1.position_m.0`, `bodies.r1.valid`, ... whatever the body order. A column a
 message lacks is empty; true/false are written as `true`/`false`, null as empty. The foxglove `/scene`
 channel (derived from the mocap frames, thousands of nested fields) is left out unless asked for.
-Incomplete files are salvaged first (`ground.review.readable_copy`).
+An incomplete file (its recorder was killed) is read up to its last complete record, with a warning.
 """
 
 from __future__ import annotations
@@ -17,15 +17,14 @@ import csv
 import fnmatch
 import json
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mcap.records import Channel, Message
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel
 
-from ground.review import readable_copy
+from ground.flightlog.reader import Message, ReadState, channel_messages
 from onboard.errors import ConfigError
 
 BASE_COLUMNS = ("log_time_ns", "publish_time_ns", "sequence")
@@ -90,18 +89,6 @@ def _cell(v: Any) -> Any:
     return v
 
 
-def _messages(path: Path) -> Iterator[tuple[Channel, Message]]:
-    with open(path, "rb") as fh:
-        channels: dict[int, Channel] = {}
-        for record in StreamReader(fh, record_size_limit=1 << 30).records:
-            if isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                ch = channels.get(record.channel_id)
-                if ch is not None:
-                    yield ch, record
-
-
 def _selected(topic: str, patterns: Sequence[str] | None, include_scene: bool) -> bool:
     if patterns:
         return any(fnmatch.fnmatchcase(topic, p) for p in patterns)
@@ -135,36 +122,39 @@ def export_csv(
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    with readable_copy(source, warnings) as path:
-        columns: dict[str, dict[str, None]] = {}  # file -> ordered set of columns
-        names: dict[str, str] = {}
-        for ch, msg in _messages(path):
+    state = ReadState(size=0)
+    columns: dict[str, dict[str, None]] = {}  # file -> ordered set of columns
+    names: dict[str, str] = {}
+    for ch, msg in channel_messages(source, state):
+        if not _selected(ch.topic, patterns, include_scene):
+            continue
+        name, row = _row(ch, msg)
+        cols = columns.setdefault(name, dict.fromkeys(BASE_COLUMNS))
+        names[name] = ch.topic
+        for c in row:
+            if c not in cols:
+                cols[c] = None
+    damage = state.damage()
+    if damage is not None:
+        warnings.append(f"{source} is incomplete: {damage}; exported what lies in its complete records")
+    files = {}
+    writers = {}
+    rows: dict[str, int] = {}
+    try:
+        for name, cols in columns.items():
+            fh = files[name] = open(out / name, "w", newline="")  # noqa: SIM115 - closed below
+            writers[name] = csv.DictWriter(fh, fieldnames=list(cols), restval="")
+            writers[name].writeheader()
+            rows[name] = 0
+        for ch, msg in channel_messages(source):
             if not _selected(ch.topic, patterns, include_scene):
                 continue
             name, row = _row(ch, msg)
-            cols = columns.setdefault(name, dict.fromkeys(BASE_COLUMNS))
-            names[name] = ch.topic
-            for c in row:
-                if c not in cols:
-                    cols[c] = None
-        files = {}
-        writers = {}
-        rows: dict[str, int] = {}
-        try:
-            for name, cols in columns.items():
-                fh = files[name] = open(out / name, "w", newline="")  # noqa: SIM115 - closed below
-                writers[name] = csv.DictWriter(fh, fieldnames=list(cols), restval="")
-                writers[name].writeheader()
-                rows[name] = 0
-            for ch, msg in _messages(path):
-                if not _selected(ch.topic, patterns, include_scene):
-                    continue
-                name, row = _row(ch, msg)
-                writers[name].writerow({k: _cell(v) for k, v in row.items()})
-                rows[name] += 1
-        finally:
-            for fh in files.values():
-                fh.close()
+            writers[name].writerow({k: _cell(v) for k, v in row.items()})
+            rows[name] += 1
+    finally:
+        for fh in files.values():
+            fh.close()
     return [
         ExportedTopic(names[name], out / name, rows[name], len(columns[name])) for name in sorted(columns)
     ]

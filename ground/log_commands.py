@@ -301,7 +301,7 @@ def _record(args: argparse.Namespace) -> int:
 
 
 def _recover(args: argparse.Namespace) -> int:
-    from ground.recorder import recover
+    from ground.flightlog.recover import recover
 
     _check_output(args.output, args.force)
     report = recover(args.source, args.output)
@@ -315,9 +315,9 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 def _bench_recorder(args: argparse.Namespace) -> int:
-    from ground.recorder import bench
+    from ground.bench_flightlog import bench_recorder
 
-    result = bench(args.messages)
+    result = bench_recorder(args.messages)
     if args.json:
         print(json.dumps(result))
         return 0
@@ -337,12 +337,13 @@ def _bench_recorder(args: argparse.Namespace) -> int:
 
 
 def _review(args: argparse.Namespace) -> int:
-    from ground.review import format_report, review
+    from ground.flightlog.report import format_report
+    from ground.flightlog.review import review
 
     result = review(args.flight)
     plots = None
     if args.plot:
-        from ground.review_plot import plot_review
+        from ground.flightlog.plots import plot_review
 
         plots = [str(p) for p in plot_review(result, args.plot)]
     if args.json:
@@ -418,9 +419,9 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _bench_review(args: argparse.Namespace) -> int:
-    from ground.review import bench
+    from ground.bench_flightlog import bench_review
 
-    result = bench(
+    result = bench_review(
         minutes=args.minutes,
         robots=args.robots,
         targets=args.targets,

@@ -1,5 +1,5 @@
-"""The flight recorder (every message of a fleet into a crash-safe MCAP file, with Foxglove scene and log
-channels) and `recover`, which salvages an MCAP file whose recorder was killed.
+"""The flight recorder: every message of a fleet into a crash-safe MCAP file, with Foxglove scene and log
+channels. Reading, reviewing and salvaging the files is `ground.flightlog`'s.
 
 File layout written by FlightRecorder (MCAP, chunked, zstd):
 
@@ -17,8 +17,9 @@ File layout written by FlightRecorder (MCAP, chunked, zstd):
 
 Crash safety: zenoh callbacks only push (key, payload, receive time) into a queue; one writer thread writes,
 and finishes the current chunk (flush + fsync) so that no received message stays unwritten for longer than
-flush_interval_s. A killed recorder leaves a file without summary or footer, which `recover` turns into a
-complete one; only the last unflushed part (at most flush_interval_s of data) is lost.
+flush_interval_s. A killed recorder leaves a file without summary or footer, which the review reads as it is
+and `ground.flightlog.recover` turns into a complete one; only the last unflushed part (at most
+flush_interval_s of data) is lost.
 """
 
 from __future__ import annotations
@@ -30,31 +31,15 @@ import json
 import os
 import platform
 import queue
-import struct
 import subprocess
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
-from mcap.records import (
-    Attachment,
-    Channel,
-    Chunk,
-    DataEnd,
-    Footer,
-    Header,
-    Message,
-    Metadata,
-    Schema,
-)
-from mcap.stream_reader import breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from ground import foxglove
@@ -73,7 +58,6 @@ LOGGER_NAME = "meca.recorder"
 JSON_ENCODING = "json"
 RAW_ENCODING = "application/octet-stream"
 SCHEMA_ENCODING = "jsonschema"
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 MAX_BACKLOG = 200_000  # queued messages (about 3 minutes of a 10-robot fleet): past it new ones are dropped
 CLOSE_TIMEOUT_S = 5.0
 _BATCH = 2000  # messages written between two flush checks
@@ -101,10 +85,6 @@ _MSG, _ALIVE, _LOG, _STOP = 0, 1, 2, 3
 
 class RecorderError(MecaError):
     """The recorder could not write its file (disk full, permissions) or finish it in time."""
-
-
-class RecoverError(MecaError):
-    """A file given to `recover` is not an MCAP file, or cannot be read or written."""
 
 
 def _dumps(obj: Any) -> bytes:
@@ -298,8 +278,9 @@ class FlightRecorder:
         put = sample.kind == zenoh.SampleKind.PUT
         self._queue.put((_ALIVE, str(sample.key_expr), put, self._clock.now_ns()))
 
-    def _enqueue(self, key: str, payload: bytes, recv_t_ns: int) -> None:
-        """What the sample callback does, for benchmarks that feed the writer without zenoh."""
+    def enqueue(self, key: str, payload: bytes, recv_t_ns: int) -> None:
+        """What the sample callback does with a message, for benchmarks that feed the writer without zenoh
+        (`ground.bench_flightlog`)."""
         self._queue.put((_MSG, key, payload, recv_t_ns, time.monotonic()))
 
     # --- Writer thread ------------------------------------------------------------------------------------
@@ -617,336 +598,3 @@ def config_metadata(fleet: FleetConfig, mission: MissionConfig | None = None) ->
         out["model"] = model
     out["software"] = software_metadata()
     return out
-
-
-# --- Salvage ------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RecoveryReport:
-    """What `recover` found in a file and wrote to the new one."""
-
-    source: Path
-    output: Path
-    source_bytes: int
-    messages: int
-    channels: int  # channels that have at least one recovered message
-    schemas: int
-    metadata: int
-    attachments: int
-    had_footer: bool  # the file was complete (its recorder finished it)
-    dropped_bytes: int  # bytes at the end that were not a complete record (or after the footer's magic)
-    partial_record: str | None  # opcode name of that partial record ("record header" when cut in the header)
-    bad_chunks: int  # complete chunks that failed their CRC or did not decompress (skipped)
-    bad_records: int  # complete records that did not parse (skipped)
-    orphan_messages: int  # messages whose channel was never defined (skipped)
-    first_log_time_ns: int | None
-    last_log_time_ns: int | None
-    per_topic: Mapping[str, int] = field(default_factory=dict)
-
-    def summary(self) -> str:
-        """A few lines for the operator: what was recovered and what was lost."""
-        span = ""
-        if self.first_log_time_ns is not None and self.last_log_time_ns is not None:
-            span = f", {(self.last_log_time_ns - self.first_log_time_ns) / 1e9:.3f} s of log time"
-        lines = [
-            f"recovered {self.messages} messages on {self.channels} channels ({self.schemas} schemas, "
-            f"{self.metadata} metadata records, {self.attachments} attachments{span}) into {self.output}"
-        ]
-        if self.had_footer:
-            lines.append(f"{self.source} was complete (it has its footer): nothing was lost")
-        elif self.partial_record is not None:
-            lines.append(
-                f"{self.source} has no footer (its recorder was stopped abruptly); the last "
-                f"{self.dropped_bytes} bytes were a partial {self.partial_record} record and are lost"
-            )
-        else:
-            lines.append(f"{self.source} has no footer but ends at a record boundary: no partial record")
-        if self.bad_chunks or self.bad_records or self.orphan_messages:
-            lines.append(
-                f"skipped {self.bad_chunks} corrupt chunks, {self.bad_records} unreadable records and "
-                f"{self.orphan_messages} messages of unknown channels"
-            )
-        return "\n".join(lines)
-
-
-def _opcode_name(opcode: int) -> str:
-    try:
-        return Opcode(opcode).name
-    except ValueError:
-        return f"unknown (opcode 0x{opcode:02x})"
-
-
-_READERS: dict[int, Any] = {
-    Opcode.HEADER: Header.read,
-    Opcode.FOOTER: Footer.read,
-    Opcode.SCHEMA: Schema.read,
-    Opcode.CHANNEL: Channel.read,
-    Opcode.CHUNK: Chunk.read,
-    Opcode.METADATA: Metadata.read,
-    Opcode.ATTACHMENT: Attachment.read,
-    Opcode.DATA_END: DataEnd.read,
-}
-
-
-@dataclass
-class _ScanState:
-    size: int
-    good_end: int = 0  # offset just past the last complete record
-    partial: str | None = None
-    footer: bool = False
-    bad_chunks: int = 0
-    bad_records: int = 0
-
-
-def _scan(f: io.BufferedReader, state: _ScanState) -> Iterator[Any]:
-    """The records of an MCAP stream in file order, the records of each chunk in place of the chunk; stops at
-    the footer or at the first record that the file ends inside of. Lenient: a complete record or chunk that
-    does not parse is counted and skipped, since its length still tells where the next one starts."""
-    if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-        raise RecoverError("not an MCAP file (its first 8 bytes are not the MCAP magic)")
-    pos = state.good_end = len(MCAP_MAGIC)
-    while True:
-        head = f.read(9)
-        if len(head) < 9:
-            if head:
-                state.partial = "record header"
-            return
-        opcode, length = struct.unpack("<BQ", head)
-        if length > state.size - pos - 9:
-            state.partial = _opcode_name(opcode)
-            return
-        body = f.read(length)
-        pos += 9 + length
-        reader = _READERS.get(opcode)
-        try:
-            if opcode == Opcode.MESSAGE:
-                record = Message.read(ReadDataStream(io.BytesIO(body)), length)
-            elif reader is not None:
-                record = reader(ReadDataStream(io.BytesIO(body)))
-            else:  # indexes, statistics, summary offsets: the new file gets its own
-                record = None
-        except (McapError, struct.error, UnicodeDecodeError, ValueError):
-            state.bad_records += 1
-            state.good_end = pos
-            continue
-        state.good_end = pos
-        if isinstance(record, Chunk):
-            try:
-                inner = breakup_chunk(record, validate_crc=True)
-            # A corrupt chunk fails in the decompressor (zstd or lz4 errors), the CRC check or the record
-            # parser, each with its own exception types: whatever it is, the chunk is skipped and counted.
-            except Exception:  # noqa: BLE001
-                state.bad_chunks += 1
-                continue
-            yield from inner
-        elif isinstance(record, Footer):
-            state.footer = True
-            if f.read(len(MCAP_MAGIC)) == MCAP_MAGIC:
-                state.good_end = pos + len(MCAP_MAGIC)
-            return
-        elif record is not None:
-            yield record
-
-
-def recover(source: str | os.PathLike[str], output: str | os.PathLike[str]) -> RecoveryReport:
-    """Salvage an MCAP file whose writer was killed (no summary, no footer, maybe a partial last record) into
-    a complete MCAP file at `output`: every schema, channel, metadata record, attachment and message that lies
-    in complete records, in file order. Works on a complete file too (then it copies it). The output is
-    written beside `output` and renamed into place when complete."""
-    src, dst = Path(source), Path(output)
-    if not src.is_file():
-        raise RecoverError(f"{src}: no such file")
-    if dst.exists() and dst.resolve() == src.resolve():
-        raise RecoverError(f"{dst}: the output must not be the file being recovered")
-    tmp = dst.with_name(dst.name + ".partial")
-    state = _ScanState(size=src.stat().st_size)
-    schema_ids: dict[int, int] = {}  # old id -> new id
-    channel_ids: dict[int, tuple[int, str]] = {}  # old id -> (new id, topic)
-    per_topic: dict[str, int] = {}
-    used_channels: set[int] = set()
-    n_meta = n_att = n_msgs = orphans = 0
-    first = last = None
-    header = Header(profile="", library="")
-    try:
-        with open(src, "rb") as f, open(tmp, "wb") as out:
-            records = _scan(f, state)
-            head = next(records, None)
-            if isinstance(head, Header):
-                header = head
-            writer = Writer(out, compression=CompressionType.ZSTD)
-            library = f"meca log recover ({LIBRARY_IDENTIFIER})"
-            writer.start(profile=header.profile, library=f"{library}; recorded by {header.library}")
-            pending = [] if head is None or isinstance(head, Header) else [head]
-            for record in itertools.chain(pending, records):
-                if isinstance(record, Message):
-                    target = channel_ids.get(record.channel_id)
-                    if target is None:
-                        orphans += 1
-                        continue
-                    writer.add_message(
-                        target[0], record.log_time, record.data, record.publish_time, record.sequence
-                    )
-                    per_topic[target[1]] = per_topic.get(target[1], 0) + 1
-                    used_channels.add(target[0])
-                    n_msgs += 1
-                    first = record.log_time if first is None else min(first, record.log_time)
-                    last = record.log_time if last is None else max(last, record.log_time)
-                elif isinstance(record, Schema):
-                    if record.id not in schema_ids:  # the summary repeats schemas and channels
-                        schema_ids[record.id] = writer.register_schema(
-                            record.name, record.encoding, record.data
-                        )
-                elif isinstance(record, Channel):
-                    if record.id not in channel_ids:
-                        schema = schema_ids.get(record.schema_id, 0)
-                        new = writer.register_channel(
-                            record.topic, record.message_encoding, schema, dict(record.metadata)
-                        )
-                        channel_ids[record.id] = (new, record.topic)
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, dict(record.metadata))
-                    n_meta += 1
-                elif isinstance(record, Attachment):
-                    writer.add_attachment(
-                        record.create_time, record.log_time, record.name, record.media_type, record.data
-                    )
-                    n_att += 1
-            writer.add_metadata(
-                "recovery",
-                {
-                    "source": src.name,
-                    "source_bytes": str(state.size),
-                    "had_footer": "true" if state.footer else "false",
-                    "dropped_bytes": str(state.size - state.good_end),
-                    "partial_record": state.partial or "",
-                    "recovered_messages": str(n_msgs),
-                },
-            )
-            writer.finish()
-        os.replace(tmp, dst)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise RecoverError(f"recover {src} -> {dst}: {exc.strerror or exc}") from None
-    except RecoverError as exc:
-        tmp.unlink(missing_ok=True)
-        raise RecoverError(f"{src}: {exc}") from None
-    return RecoveryReport(
-        source=src,
-        output=dst,
-        source_bytes=state.size,
-        messages=n_msgs,
-        channels=len(used_channels),
-        schemas=len(schema_ids),
-        metadata=n_meta,
-        attachments=n_att,
-        had_footer=state.footer,
-        dropped_bytes=state.size - state.good_end,
-        partial_record=state.partial,
-        bad_chunks=state.bad_chunks,
-        bad_records=state.bad_records,
-        orphan_messages=orphans,
-        first_log_time_ns=first,
-        last_log_time_ns=last,
-        per_topic=per_topic,
-    )
-
-
-# --- Benchmark ----------------------------------------------------------------------------------------------
-
-
-def _bench_traffic(fleet: str, n_messages: int, n_robots: int = 10) -> list[tuple[str, bytes]]:
-    """A fleet's traffic mix: per mocap frame (n_robots robots, 2 targets, 2 obstacles) one status per robot."""
-    robots = [f"r{i + 1}" for i in range(n_robots)]
-    out: list[tuple[str, bytes]] = []
-    t0 = 1_700_000_000_000_000_000
-    for tick in itertools.count():
-        t = t0 + tick * 10_000_000
-        bodies = [
-            protocol.MocapBody(r, "robot", (0.1 * i, 0.001 * tick), (0.1, 0.0)) for i, r in enumerate(robots)
-        ]
-        bodies += [protocol.MocapBody(f"t{k}", "target", (0.5 * k, 0.0), (0.0, 0.2)) for k in (1, 2)]
-        bodies += [protocol.MocapBody(f"o{k}", "obstacle", (-0.5, 0.4 * k), None) for k in (1, 2)]
-        out.append((keys.mocap(fleet), protocol.encode(protocol.MocapFrame(tick, t, tuple(bodies)))))
-        for r in robots:
-            status = protocol.RobotStatus(tick, t, r, "RUNNING", 3.0, 800.0, 1500.0)
-            out.append((keys.robot_status(fleet, r), protocol.encode(status)))
-        if len(out) >= n_messages:
-            return out[:n_messages]
-    raise AssertionError("unreachable")
-
-
-def _written(rec: FlightRecorder, fleet: str) -> int:
-    prefix = f"{keys.ROOT}/{fleet}/"
-    return sum(n for topic, n in rec.counts().items() if topic.startswith(prefix))
-
-
-def bench(n_messages: int = 20_000, directory: str | os.PathLike[str] | None = None) -> dict[str, float]:
-    """Recorder throughput on this machine [messages/s] with a fleet's traffic mix (`_bench_traffic`):
-
-    writer_msgs_per_s: queue -> file, the writer thread alone (fed as the zenoh callback would feed it);
-    zenoh_msgs_per_s: publish -> zenoh (loopback, reliable, congestion control BLOCK) -> queue -> file;
-    close_s: time close() takes; bytes_per_msg: file size per message (zstd chunks).
-    """
-    import socket
-    import tempfile
-
-    import zenoh
-
-    from onboard.clock import RealClock
-    from onboard.zsession import ZenohSession, loopback_config
-
-    fleet = "bench"
-    traffic = _bench_traffic(fleet, n_messages)
-    clock = RealClock()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    result: dict[str, float] = {"messages": float(n_messages)}
-    with (
-        tempfile.TemporaryDirectory(dir=directory) as tmp,
-        ZenohSession(loopback_config(port), handle_signals=False) as rx,
-        ZenohSession(loopback_config(None, (port,)), handle_signals=False) as tx,
-    ):
-        rec = FlightRecorder(rx.session, fleet, Path(tmp) / "writer.mcap", {}, clock=clock)
-        rec.start()
-        t0 = time.perf_counter()
-        for key, payload in traffic:
-            rec._enqueue(key, payload, clock.now_ns())
-        while _written(rec, fleet) < n_messages:
-            time.sleep(0.001)
-        result["writer_msgs_per_s"] = n_messages / (time.perf_counter() - t0)
-        rec.close()
-
-        path = Path(tmp) / "zenoh.mcap"
-        rec = FlightRecorder(rx.session, fleet, path, {}, clock=clock)
-        rec.start()
-        pubs = {
-            key: tx.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
-            )
-            for key in dict(traffic)
-        }
-        deadline = time.monotonic() + 10.0
-        while not all(p.matching_status.matching for p in pubs.values()):
-            if time.monotonic() > deadline:
-                raise RecorderError("bench: the publisher never saw the recorder's subscriber")
-            time.sleep(0.01)
-        t0 = time.perf_counter()
-        for key, payload in traffic:
-            pubs[key].put(payload)
-        t_pub = time.perf_counter() - t0
-        deadline = time.monotonic() + 60.0
-        while _written(rec, fleet) < n_messages and time.monotonic() < deadline:
-            time.sleep(0.001)
-        received = _written(rec, fleet)
-        result["zenoh_msgs_per_s"] = received / (time.perf_counter() - t0)
-        result["publish_msgs_per_s"] = n_messages / t_pub
-        result["zenoh_lost"] = float(n_messages - received)
-        t0 = time.perf_counter()
-        rec.close()
-        result["close_s"] = time.perf_counter() - t0
-        result["bytes_per_msg"] = path.stat().st_size / n_messages
-        for p in pubs.values():
-            p.undeclare()
-    return result

@@ -15,7 +15,6 @@ would drive them with old data: `replay` refuses unless `force` (or publish unde
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import os
 import threading
@@ -24,10 +23,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from mcap.records import Channel, Message
-from mcap.stream_reader import StreamReader
+import msgspec
+from mcap.records import Channel
 
-from ground.review import readable_copy
+from ground.flightlog.reader import Message, ReadState, read_records
 from onboard import keys, protocol
 from onboard.clock import Clock, clock_from_env
 from onboard.errors import MecaError
@@ -99,20 +98,24 @@ def iter_log(
     path: Path, topics: tuple[str, ...], warnings: list[str]
 ) -> Iterator[tuple[int, str, str, bytes]]:
     """(log_time [ns], topic kind, key, payload) of the json messages on the chosen topics, in file order (the
-    recorder writes in receive order). Incomplete files are salvaged first (see review.readable_copy)."""
-    with readable_copy(path, warnings) as readable, open(readable, "rb") as fh:
-        channels: dict[int, tuple[str, str] | None] = {}
-        for record in StreamReader(fh, record_size_limit=1 << 30).records:
-            if isinstance(record, Channel):
-                kind = None
-                if record.message_encoding == "json":
-                    with contextlib.suppress(keys.KeyExprError):
-                        kind = keys.parse(record.topic).topic
-                channels[record.id] = (kind, record.topic) if kind in topics else None
-            elif isinstance(record, Message):
-                hit = channels.get(record.channel_id)
-                if hit is not None:
-                    yield record.log_time, hit[0], hit[1], record.data
+    recorder writes in receive order). An incomplete file is read up to its last complete record, and what is
+    missing is added to warnings once the walk is over."""
+    state = ReadState(size=0)
+    channels: dict[int, tuple[str, str] | None] = {}
+    for record in read_records(path, state):
+        if type(record) is Message:
+            hit = channels.get(record.channel_id)
+            if hit is not None:
+                yield record.log_time, hit[0], hit[1], record.data
+        elif isinstance(record, Channel) and record.id not in channels:
+            kind = None
+            if record.message_encoding == "json":
+                with contextlib.suppress(keys.KeyExprError):
+                    kind = keys.parse(record.topic).topic
+            channels[record.id] = (kind, record.topic) if kind in topics else None
+    damage = state.damage()
+    if damage is not None:
+        warnings.append(f"{path} is incomplete: {damage}; replayed what lies in its complete records")
 
 
 def _restamp(kind: str, payload: bytes, t_ns: Callable[[int], int]) -> bytes:
@@ -120,7 +123,7 @@ def _restamp(kind: str, payload: bytes, t_ns: Callable[[int], int]) -> bytes:
     decode = _DECODERS.get(kind)
     if decode is not None:
         msg = decode(payload)
-        return protocol.encode(dataclasses.replace(msg, t_ns=t_ns(msg.t_ns)))
+        return protocol.encode(msgspec.structs.replace(msg, t_ns=t_ns(msg.t_ns)))
     obj = json.loads(payload)  # plant truth: plain JSON with a t_ns
     if isinstance(obj, dict) and type(obj.get("t_ns")) is int:
         obj["t_ns"] = t_ns(obj["t_ns"])

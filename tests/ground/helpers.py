@@ -21,9 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from onboard import keys, protocol
-from onboard.protocol import MissionVerifier, RobotStatus, WireError
+from onboard.protocol import MissionVerifier, WireError
 from onboard.zsession import ZenohSession, load_config, loopback_config
 from tests.conftest import REPO_ROOT, free_port, wait_until
+from tests.messages import robot_status
 
 FLEET = "gtest"
 
@@ -182,7 +183,7 @@ class FakeAgent:
             if now >= next_status:
                 next_status = now + self.status_period_s
                 self._seq += 1
-                msg = RobotStatus(self._seq, time.time_ns(), self.robot_id, self.state, latency_p99_us=150.0)
+                msg = robot_status(self._seq, time.time_ns(), self.robot_id, self.state, latency_p99_us=150.0)
                 self._pub.put(protocol.encode(msg))
             self._quit.wait(0.005)
 

@@ -338,9 +338,11 @@ def test_replay_of_a_bridge_log_renames_ids_back_to_body_names_and_restamps(conf
     frames = []
     for i in range(30):
         bodies = (
-            MocapBody("r1", "robot", (0.01 * i, 0.0), (1.0, 0.0)),
+            MocapBody("r1", "robot", (0.01 * i, 0.0), (1.0, 0.0), valid=True),
             MocapBody("r2", "robot", (0.3, 0.3), None, valid=False),  # invalid: not replayed
-            MocapBody("o1", "obstacle", (0.4, 0.3), (0.0, 0.0)),  # obstacles come from the mission
+            MocapBody(
+                "o1", "obstacle", (0.4, 0.3), (0.0, 0.0), valid=True
+            ),  # obstacles come from the mission
         )
         frames.append(MocapFrame(i, T0 + i * DT_NS, bodies))
     write_mcap(path, MocapFrame.SCHEMA_NAME, [(f.t_ns, protocol.encode(f)) for f in frames])

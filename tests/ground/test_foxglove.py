@@ -40,13 +40,13 @@ def arena_frame(valid_r2: bool = True) -> MocapFrame:
         seq=7,
         t_ns=T_NS,
         bodies=(
-            MocapBody("r1", "robot", (0.25, -0.5), (0.1, 0.0)),
+            MocapBody("r1", "robot", (0.25, -0.5), (0.1, 0.0), valid=True),
             MocapBody("r2", "robot", (-1.0, 1.0), (0.0, -0.3), valid=valid_r2),
-            MocapBody("r3", "robot", (0.0, 0.3), None),
-            MocapBody("r4", "robot", (0.4, 0.3), None),
-            MocapBody("t1", "target", (0.0, 0.0), (0.05, 0.05)),
-            MocapBody("t2", "target", (1.0, 1.0), None),
-            MocapBody("o1", "obstacle", (0.4, 0.4), None),
+            MocapBody("r3", "robot", (0.0, 0.3), None, valid=True),
+            MocapBody("r4", "robot", (0.4, 0.3), None, valid=True),
+            MocapBody("t1", "target", (0.0, 0.0), (0.05, 0.05), valid=True),
+            MocapBody("t2", "target", (1.0, 1.0), None, valid=True),
+            MocapBody("o1", "obstacle", (0.4, 0.4), None, valid=True),
         ),
     )
 

@@ -23,6 +23,7 @@ from onboard.protocol import (
 )
 from sim import task
 from tests.ground.helpers import FLEET, ManualClock, write_files
+from tests.messages import mission_state
 
 KEY = b"m" * 32
 IDS = ("r1", "r2", "r3", "r4", "r5", "r6")
@@ -37,7 +38,7 @@ def ring(centre: tuple[float, float], n: int, radius: float) -> list[tuple[float
 
 def frame(seq: int, t_ns: int, robots: list[tuple[float, float]], valid: bool = True) -> MocapFrame:
     bodies = [MocapBody(r, "robot", p, (0.0, 0.0), valid) for r, p in zip(IDS, robots, strict=True)]
-    bodies += [MocapBody(t, "target", p, (0.0, 0.0)) for t, p in TARGETS.items()]
+    bodies += [MocapBody(t, "target", p, (0.0, 0.0), valid=True) for t, p in TARGETS.items()]
     return MocapFrame(seq, t_ns, tuple(bodies))
 
 
@@ -292,4 +293,4 @@ def test_mission_ids_are_valid_and_sortable_by_time():
     a = new_mission_id("demo", 1_700_000_000_000_000_000)
     b = new_mission_id("demo", 1_700_000_000_001_000_000)
     assert a == "demo-20231114T221320.000Z" and a < b
-    MissionState(1, 1, a, "IDLE", "paper", 5.0)  # accepted by the wire format
+    mission_state(1, 1, a, "IDLE", "paper", 5.0)  # accepted by the wire format

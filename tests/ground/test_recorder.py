@@ -26,21 +26,22 @@ from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import breakup_chunk
 
 from ground import foxglove
+from ground.flightlog.reader import MCAP_MAGIC
+from ground.flightlog.recover import recover
 from ground.recorder import (
     ALIVE_SCHEMA_NAME,
     LOG_TOPIC,
-    MCAP_MAGIC,
     RAW_ENCODING,
     SCENE_TOPIC,
     FlightRecorder,
     RecorderError,
     body_radii,
-    recover,
 )
 from onboard import keys, protocol
 from onboard.clock import RealClock, ScaledClock
 from tests.conftest import free_port, wait_until
 from tests.ground.test_recover import read_mcap, start_recorder
+from tests.messages import robot_status
 
 FLEET = "lab1"
 UPSTREAM_DIR = Path(__file__).resolve().parents[3] / "shared" / "foxglove-schemas"
@@ -139,10 +140,10 @@ def arena(tick: int, n_robots: int, t_ns: int) -> protocol.MocapFrame:
         for i in range(n_robots)
     ]
     bodies += [
-        protocol.MocapBody("t1", "target", (0.3 * math.cos(phase), 0.2), (0.0, 0.1)),
-        protocol.MocapBody("t2", "target", (-0.3, 0.2 * math.sin(phase)), None),
-        protocol.MocapBody("o1", "obstacle", (0.4, 0.3), None),
-        protocol.MocapBody("o2", "obstacle", (-0.5, -0.4), None),
+        protocol.MocapBody("t1", "target", (0.3 * math.cos(phase), 0.2), (0.0, 0.1), valid=True),
+        protocol.MocapBody("t2", "target", (-0.3, 0.2 * math.sin(phase)), None, valid=True),
+        protocol.MocapBody("o1", "obstacle", (0.4, 0.3), None, valid=True),
+        protocol.MocapBody("o2", "obstacle", (-0.5, -0.4), None, valid=True),
     ]
     return protocol.MocapFrame(tick, t_ns, tuple(bodies))
 
@@ -191,7 +192,15 @@ def publish_fleet(port: int, fleet: str, duration_s: float, rate_hz: float, n_ro
         mocap.put(protocol.encode(arena(tick, n_robots, t)))
         counts[keys.mocap(fleet)] += 1
         for r, pub in zip(robots, status, strict=True):
-            msg = protocol.RobotStatus(tick, clock.now_ns(), r, "RUNNING", 4.0, 700.0, 1200.0 + tick % 50)
+            msg = robot_status(
+                tick,
+                clock.now_ns(),
+                r,
+                "RUNNING",
+                mocap_age_ms=4.0,
+                latency_p50_us=700.0,
+                latency_p99_us=1200.0 + tick % 50,
+            )
             pub.put(protocol.encode(msg))
             counts[keys.robot_status(fleet, r)] += 1
     wall_s = (clock.now_ns() - t0) / 1e9
@@ -332,7 +341,7 @@ def recording(zenoh_pair, tmp_path):
 
 
 def status(seq: int, robot: str = "r1", t_ns: int | None = None) -> bytes:
-    return protocol.encode(protocol.RobotStatus(seq, t_ns or time.time_ns(), robot, "IDLE"))
+    return protocol.encode(robot_status(seq, t_ns or time.time_ns(), robot, "IDLE"))
 
 
 def test_close_finishes_a_complete_file_quickly_and_twice_is_harmless(recording, zenoh_pair):

@@ -17,12 +17,15 @@ from typing import Any, NamedTuple
 
 import pytest
 from mcap.reader import SeekingReader
+from mcap.records import Channel
 from mcap.writer import CompressionType, Writer
 
-from ground.recorder import MCAP_MAGIC, RecoverError, recover
+from ground.flightlog.reader import MCAP_MAGIC, Message, ReadState, read_records
+from ground.flightlog.recover import RecoverError, recover
 from onboard import keys, protocol
 from onboard.cli import main as meca
 from tests.conftest import free_port, wait_until
+from tests.messages import robot_status
 
 
 class Rec(NamedTuple):
@@ -67,7 +70,7 @@ def write_sample(path: Path, n: int = 60, finish: bool = True) -> list[Rec]:
     """A small chunked MCAP file like the recorder's: 2 schemas, 3 channels (one schemaless), metadata,
     flushes every 10 messages; returns the messages written, in order."""
     f = open(path, "wb")  # noqa: SIM115 - left open on purpose when finish is False (a killed writer)
-    w = Writer(f, chunk_size=4096, compression=CompressionType.ZSTD)
+    w = Writer(f, chunk_size=16384, compression=CompressionType.ZSTD)  # a chunk per flush
     w.start(library="test")
     w.add_metadata("fleet", {"fleet": "lab1", "text": "fleet: lab1\n"})
     status = w.register_schema(
@@ -208,6 +211,76 @@ def test_corrupt_chunk_is_skipped_and_the_chunks_after_it_are_recovered(tmp_path
     assert "1 corrupt chunks" in report.summary()
 
 
+def _read(path: Path, by_channel: bool) -> tuple[list[tuple], ReadState]:
+    """(topic, log time, publish time, sequence, data) of every message the lenient reader gives, in file
+    order (by channel, then file order, with by_channel), and what it found."""
+    state = ReadState(size=0)
+    buckets: dict[int, list[Message]] | None = {} if by_channel else None
+    topics: dict[int, str] = {}
+    out = []
+    for record in read_records(path, state, buckets):
+        if isinstance(record, Message):
+            out.append(
+                (topics[record.channel_id], *record[2:3], record.publish_time, record.sequence, record.data)
+            )
+        elif isinstance(record, Channel):
+            topics[record.id] = record.topic
+    for channel_id, msgs in (buckets or {}).items():
+        out += [(topics[channel_id], m.log_time, m.publish_time, m.sequence, m.data) for m in msgs]
+    return out, state
+
+
+def test_the_reader_gives_the_messages_of_the_complete_chunks_whatever_byte_the_file_ends_at(tmp_path):
+    full = tmp_path / "full.mcap"
+    written = write_sample(full)
+    data = full.read_bytes()
+    with open(full, "rb") as f:
+        ends = [
+            ci.chunk_start_offset + ci.chunk_length for ci in SeekingReader(f).get_summary().chunk_indexes
+        ]
+    boundaries = [len(MCAP_MAGIC), *record_ends(data)]
+    cut_file = tmp_path / "cut.mcap"
+    for cut in sorted({len(MCAP_MAGIC), len(data), *(b + d for b in boundaries for d in (-1, 0, 1))}):
+        if not len(MCAP_MAGIC) <= cut <= len(data):
+            continue
+        cut_file.write_bytes(data[:cut])
+        expected = [(r.topic, r.log_time, r.publish_time, r.sequence, r.data) for r in written]
+        expected = expected[: 10 * sum(1 for e in ends if e <= cut)]
+        got, state = _read(cut_file, by_channel=False)
+        assert got == expected, f"cut at {cut} of {len(data)} bytes"
+        grouped, state_b = _read(cut_file, by_channel=True)
+        assert grouped == sorted(
+            expected, key=lambda m: list(dict.fromkeys(x[0] for x in expected)).index(m[0])
+        )
+        assert state == state_b
+        last_complete = max(b for b in boundaries if b <= cut)
+        assert state.dropped_bytes == (0 if cut == len(data) else cut - last_complete), f"cut at {cut}"
+        assert (state.partial is None) == (cut in boundaries or cut > boundaries[-1]), f"cut at {cut}"
+        assert state.complete == (cut == len(data)) and state.footer == (cut >= boundaries[-1])
+        assert (state.damage() is None) == state.complete
+    assert state.damage() is None
+
+
+def test_a_chunk_that_fails_its_crc_is_skipped_by_the_reader_and_by_recover(tmp_path):
+    full, bad, out = tmp_path / "full.mcap", tmp_path / "bad.mcap", tmp_path / "out.mcap"
+    written = write_sample(full)
+    data = bytearray(full.read_bytes())
+    with open(full, "rb") as f:
+        second = SeekingReader(f).get_summary().chunk_indexes[1]
+    # The chunk's uncompressed_crc field (after the opcode, the length and the two time stamps, and the
+    # uncompressed size): the records still decompress, only the check can tell.
+    crc_at = second.chunk_start_offset + 9 + 8 + 8 + 8
+    data[crc_at] ^= 0x01
+    bad.write_bytes(bytes(data))
+    got, state = _read(bad, by_channel=False)
+    kept = written[:10] + written[20:]
+    assert got == [(r.topic, r.log_time, r.publish_time, r.sequence, r.data) for r in kept]
+    assert (state.bad_chunks, state.bad_records, state.partial) == (1, 0, None) and "CRC" in state.error
+    assert not state.complete and "1 corrupt chunks" in state.damage()
+    report = recover(bad, out)
+    assert report.bad_chunks == 1 and read_mcap(out)[0] == kept
+
+
 def test_a_file_that_is_not_mcap_is_a_one_line_cli_error(tmp_path, capsys):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file at all")
@@ -288,9 +361,9 @@ def test_sigkilled_recorder_process_loses_nothing_older_than_one_second(repo_roo
         period_s, t_start = 0.005, time.monotonic()
         for i in range(100_000):
             t = time.time_ns()
-            status_pub.put(protocol.encode(protocol.RobotStatus(i, t, "r1", "RUNNING")))
+            status_pub.put(protocol.encode(robot_status(i, t, "r1", "RUNNING")))
             if i % 2 == 0:
-                body = protocol.MocapBody("r1", "robot", (0.001 * i, 0.0), (0.2, 0.0))
+                body = protocol.MocapBody("r1", "robot", (0.001 * i, 0.0), (0.2, 0.0), valid=True)
                 mocap_pub.put(protocol.encode(protocol.MocapFrame(i // 2, t, (body,))))
             sent.append(t)
             if time.monotonic() - t_start > 4.2:

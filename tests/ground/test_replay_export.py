@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from ground.export import csv_name, export_csv, flatten
+from ground.flightlog.flight import read_flight
 from ground.replay import ReplayError, ReplayOptions, replay
-from ground.review import read_flight
 from onboard import keys, protocol
 from onboard.clock import RealClock
 from tests.conftest import REPO_ROOT, wait_until
@@ -60,13 +60,14 @@ def test_export_writes_one_csv_per_topic_with_the_fields_as_columns(hil_flights,
     assert {"mode", "velocity_mps.0", "velocity_mps.1", "t_ns", "robot_id"} <= set(header)
 
 
-def test_export_salvages_a_truncated_file_first(hil_flights, tmp_path):
+def test_export_reads_a_truncated_file_up_to_its_last_complete_record(hil_flights, tmp_path):
     data = hil_flights.mcaps[1].read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     warnings: list[str] = []
     written = export_csv(cut, tmp_path / "csv", topics=["meca/*/mocap"], warnings=warnings)
     assert [w.topic for w in written] == [keys.mocap("demo")] and written[0].rows > 50
+    assert written[0].rows == read_flight(cut).counts[keys.mocap("demo")]  # what the review reads of it
     assert any("incomplete" in w for w in warnings), warnings
     out = subprocess.run(
         [

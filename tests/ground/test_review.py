@@ -13,14 +13,18 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from ground import review as review_mod
+from ground.bench_flightlog import synthesize_flight
+from ground.flightlog.flight import ReviewError, read_flight
+from ground.flightlog.recover import recover
+from ground.flightlog.report import format_report
+from ground.flightlog.review import review
 from ground.mission import SuccessJudge
-from ground.recorder import FlightRecorder, recover
-from ground.review import ReviewError, format_report, read_flight, review, synthesize_flight
+from ground.recorder import FlightRecorder
 from onboard import keys, protocol
 from onboard.config import load_mission
 from tests.conftest import REPO_ROOT, run_meca_json, wait_until
 from tests.ground.conftest import ESTOP_MISSION
+from tests.messages import mission_state, robot_status
 
 FLEET = "rtest"
 
@@ -186,31 +190,60 @@ def test_a_corrupt_chunk_is_skipped_with_a_warning(hil_flights, tmp_path):
     assert r.mocap["frames"] < flight.mocap.t_ns.size
 
 
-def test_the_fast_decoder_gives_what_json_decoding_gives(hil_flights, monkeypatch):
-    fast = read_flight(hil_flights.mcaps[1])
-    for name in ("_mocap_fast", "_command_fast", "_status_fast", "_mission_state_fast"):
-        monkeypatch.setattr(review_mod._Collector, name, lambda self, items: items)
-    slow = read_flight(hil_flights.mcaps[1])
-    a, b = fast.mocap, slow.mocap
-    assert a.ids == b.ids and a.kinds == b.kinds
-    for name in ("t_ns", "log_ns", "seq", "valid"):
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
-    assert np.array_equal(a.pos, b.pos, equal_nan=True)
-    assert fast.commands.keys() == slow.commands.keys()
-    for rid in fast.commands:
-        x, y = fast.commands[rid], slow.commands[rid]
-        assert np.array_equal(x.t_ns, y.t_ns) and np.array_equal(x.velocity, y.velocity)
-        assert x.mode.tolist() == y.mode.tolist()
-    for rid in fast.status:
-        x, y = fast.status[rid], slow.status[rid]
-        assert x.state.tolist() == y.state.tolist() and x.model_sha256 == y.model_sha256
-        assert np.array_equal(x.mocap_age_ms, y.mocap_age_ms, equal_nan=True)
-    states = [
-        (s.t_ns, s.state, s.success_paper, s.success_strict, s.elapsed_s) for _, s in fast.mission_states
-    ]
-    assert states == [
-        (s.t_ns, s.state, s.success_paper, s.success_strict, s.elapsed_s) for _, s in slow.mission_states
-    ]
+def test_the_columns_hold_what_the_protocol_decoder_reads_from_each_message(hil_flights):
+    """Every message of a real recording, read with mcap's own reader and decoded one by one with
+    onboard.protocol, is in the flight's columns: frame by frame, command by command, status by status."""
+    path = hil_flights.mcaps[1]
+    flight = read_flight(path)
+    assert flight.undecodable == {} and flight.complete
+    frames, commands, statuses, states = [], {}, {}, []
+    with path.open("rb") as fh:
+        for _s, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
+            try:
+                kind = keys.parse(channel.topic).topic if channel.message_encoding == "json" else None
+            except keys.KeyExprError:  # /scene, /log, the recorder's alive channel
+                continue
+            if kind == keys.MOCAP:
+                frames.append((msg.log_time, protocol.decode_mocap_frame(msg.data)))
+            elif kind == keys.CMD:
+                c = protocol.decode_robot_command(msg.data)
+                commands.setdefault(c.robot_id, []).append((msg.log_time, c))
+            elif kind == keys.STATUS:
+                st = protocol.decode_robot_status(msg.data)
+                statuses.setdefault(st.robot_id, []).append((msg.log_time, st))
+            elif kind == keys.MISSION_STATE:
+                states.append((msg.log_time, protocol.decode_mission_state(msg.data)))
+    m = flight.mocap
+    frames.sort(key=lambda x: x[1].t_ns)
+    assert m.t_ns.tolist() == [f.t_ns for _, f in frames] and m.seq.tolist() == [f.seq for _, f in frames]
+    assert m.log_ns.tolist() == [log for log, _ in frames]
+    assert m.ids == list(dict.fromkeys(b.id for _, f in frames for b in f.bodies))
+    for i, (_, f) in enumerate(frames):
+        present = {b.id for b in f.bodies}
+        for b in f.bodies:
+            j = m.column(b.id)
+            assert m.kinds[j] == b.kind and tuple(m.pos[i, j].tolist()) == b.position_m
+            assert m.valid[i, j] == b.valid
+        absent = [j for j, b in enumerate(m.ids) if b not in present]
+        assert np.isnan(m.pos[i, absent]).all() and not m.valid[i, absent].any()
+    assert flight.commands.keys() == commands.keys() and flight.status.keys() == statuses.keys()
+    for rid, rows in commands.items():
+        rows.sort(key=lambda x: x[1].t_ns)
+        c = flight.commands[rid]
+        assert c.t_ns.tolist() == [x.t_ns for _, x in rows] and c.log_ns.tolist() == [lg for lg, _ in rows]
+        assert c.mode.tolist() == [x.mode for _, x in rows]
+        assert [tuple(v) for v in c.velocity.tolist()] == [x.velocity_mps for _, x in rows]
+    for rid, rows in statuses.items():
+        rows.sort(key=lambda x: x[1].t_ns)
+        st = flight.status[rid]
+        assert st.t_ns.tolist() == [x.t_ns for _, x in rows] and st.state.tolist() == [
+            x.state for _, x in rows
+        ]
+        want_age = [np.nan if x.mocap_age_ms is None else x.mocap_age_ms for _, x in rows]
+        assert np.array_equal(st.mocap_age_ms, want_age, equal_nan=True)
+        assert st.model_sha256 == {x.model_sha256 for _, x in rows} - {""}
+        assert st.dropped == max(x.dropped for _, x in rows)
+    assert flight.mission_states == sorted(states, key=lambda x: x[1].t_ns)
 
 
 def test_review_json_and_plots_from_the_command_line(hil_flights, tmp_path):
@@ -288,18 +321,18 @@ def test_two_robots_overlapping_in_a_recorded_flight_are_one_contact_and_a_hold_
         t = t0 + i * dt
         gap = -0.01 if 40 <= i < 60 else 0.2
         bodies = (
-            protocol.MocapBody("r1", "robot", (0.0, 0.0)),
-            protocol.MocapBody("r2", "robot", (0.1 + gap, 0.0)),
-            protocol.MocapBody("r3", "robot", (0.0, 0.8)),
-            protocol.MocapBody("t1", "target", (-0.8, -0.8)),
+            protocol.MocapBody("r1", "robot", (0.0, 0.0), velocity_mps=None, valid=True),
+            protocol.MocapBody("r2", "robot", (0.1 + gap, 0.0), velocity_mps=None, valid=True),
+            protocol.MocapBody("r3", "robot", (0.0, 0.8), velocity_mps=None, valid=True),
+            protocol.MocapBody("t1", "target", (-0.8, -0.8), velocity_mps=None, valid=True),
         )
         pubs[keys.mocap(FLEET)].put(protocol.encode(protocol.MocapFrame(i, t, bodies)))
         if i % 20 == 0:
             state = "HOLD" if 20 <= i < 60 else "RUNNING"
-            pubs[keys.robot_status(FLEET, "r3")].put(protocol.encode(protocol.RobotStatus(i, t, "r3", state)))
+            pubs[keys.robot_status(FLEET, "r3")].put(protocol.encode(robot_status(i, t, "r3", state)))
         if i % 10 == 0:
             st = "TIMED_OUT" if i == 90 else "RUNNING"
-            ms = protocol.MissionState(i, t, "m1", st, "paper", 0.9, i * 0.01, reason="test")
+            ms = mission_state(i, t, "m1", st, "paper", 0.9, elapsed_s=i * 0.01, reason="test")
             pubs[keys.mission_state(FLEET)].put(protocol.encode(ms))
     assert wait_until(lambda: rec.counts().get(keys.mocap(FLEET), 0) == 100, 10.0)
     rec.close()

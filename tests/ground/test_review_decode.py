@@ -1,6 +1,6 @@
-"""The review's array decoders (mocap frames, commands, statuses, numbers) give what json.loads gives, refuse
-what is not canonical or not JSON (the json path reads or reports it), and the assignment shortcut equals the
-Assigner on every frame."""
+"""The flight's columns (`ground.flightlog.columns`) hold exactly what the protocol's decoder reads from each
+message, whatever bodies the frames list and in whatever order; what it refuses is counted per topic; and the
+analysis' assignment shortcut and group errors follow their definitions frame by frame."""
 
 from __future__ import annotations
 
@@ -11,162 +11,69 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer
 
-from ground import review as review_mod
-from ground.review import read_flight
+from ground.flightlog.analysis import INHERIT_ROWS, assign_frames, group_errors
+from ground.flightlog.flight import read_flight
 from onboard import keys, protocol
 from sim.task import Assigner
 
 FLEET = "dtest"
-
-
-def _words(texts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
-    w = np.zeros((len(texts), 24), dtype=np.uint8)
-    for i, t in enumerate(texts):
-        w[i, : len(t)] = list(t)
-    return w.view("<u8"), np.array([len(t) for t in texts])
-
-
-def _json_number(text: bytes) -> float | None:
-    try:
-        x = json.loads(text)
-    except ValueError:
-        return None
-    return float(x) if type(x) in (int, float) else None
-
-
-@pytest.mark.parametrize("long_double", [True, False], ids=["x87-long-double", "float64-only"])
-def test_numbers_equal_json_loads_bit_for_bit_and_refuse_what_json_refuses(long_double, monkeypatch):
-    if long_double and not review_mod._LONG:
-        pytest.skip("this platform's long double is not the x87 64-bit-significand format")
-    monkeypatch.setattr(review_mod, "_LONG", long_double)  # without it: float64 where that is exact
-    rng = np.random.default_rng(7)
-    values = np.concatenate(
-        [
-            rng.normal(0.0, 1.0, 40_000),
-            rng.uniform(-1.0, 1.0, 40_000) * 10.0 ** rng.integers(-9, 9, 40_000),
-            np.round(rng.normal(0.0, 10.0, 5_000), 3),
-            [0.0, -0.0, 0.1, 0.5, 1.0, 9007199254740993.0, 1e-7, 123456789.25],
-        ]
-    )
-    texts = [repr(float(x)).encode() for x in values]
-    texts += [str(int(x)).encode() for x in rng.integers(-(10**18), 10**18, 2_000)]
-    odd = [
-        b"-0",
-        b"0",
-        b"01",
-        b"-01.5",
-        b"1.",
-        b".5",
-        b"+1",
-        b"1_0",
-        b"1.2.3",
-        b"--1",
-        b"-",
-        b"1e5",
-        b"1E+05",
-    ]
-    odd += [
-        b"1.e5",
-        b"0.",
-        b"00",
-        b"-.5",
-        b"1-2",
-        b" 1",
-        b"1 ",
-        b"NaN",
-        b"inf",
-        b"1e",
-        b"0x1",
-        b"9999999999999999999",
-    ]
-    odd += [b"18446744073709551615", b"0.30000000000000004", b"0.0000000000000000000001", b"-0.0"]
-    texts = [t for t in texts + odd if len(t) <= 23]
-    words, n = _words(texts)
-    v, ok = review_mod._numbers(words, n)
-    assert ok.mean() > (0.7 if long_double else 0.3)  # the common forms take the array path
-    for text, value, fast in zip(texts, v.tolist(), ok.tolist(), strict=True):
-        want = _json_number(text)
-        if fast:
-            assert want is not None, text
-            assert np.float64(value).view(np.uint64) == np.float64(want).view(np.uint64), (text, value, want)
-    for text in (b"01", b"+1", b".5", b"1.", b"1_0", b"1.2.3", b"--1", b" 1", b"inf", b"1.e5"):
-        assert not ok[texts.index(text)], text  # for json.loads, which refuses them
-    assert (
-        ok[texts.index(b"-0")]
-        and np.signbit(v[texts.index(b"-0.0")])
-        and not np.signbit(v[texts.index(b"-0")])
-    )
+T0 = 1_700_000_000_000_000_000
 
 
 def _write(path: Path, messages: list[tuple[str, bytes]]) -> None:
-    """An MCAP file with one json channel per topic, the messages 10 ms apart."""
+    """An MCAP file with one json channel per topic, the messages 10 ms apart (log time)."""
     with path.open("wb") as fh:
-        w = Writer(fh, compression=CompressionType.ZSTD)
+        w = Writer(fh, compression=CompressionType.ZSTD, chunk_size=8192)
         w.start(profile="", library="test")
         schema = w.register_schema("x", "jsonschema", b"{}")
         channels: dict[str, int] = {}
         for i, (topic, payload) in enumerate(messages):
             if topic not in channels:
                 channels[topic] = w.register_channel(topic, "json", schema)
-            t = 1_700_000_000_000_000_000 + i * 10_000_000
+            t = T0 + i * 10_000_000
             w.add_message(channels[topic], t, payload, t, i)
         w.finish()
 
 
 def _frames(rng: np.random.Generator, n: int) -> list[bytes]:
-    """Canonical frames with what the layout allows: long ids, null velocities, lost bodies, numbers in every
-    form repr writes (exponents, -0.0, integers), a frame without bodies."""
-    out = []
+    """Frames with what the protocol allows: long ids, null velocities, lost bodies, numbers in every form
+    repr writes (exponents, -0.0, integers), frames whose bodies change (one missing, a new one, another
+    order), capture times out of order, and a frame without bodies."""
     ids = ["r1", "robot-with-a-long-id_0123456789", "t1", "o1"]
     kinds = ["robot", "robot", "target", "obstacle"]
+    out = []
     for i in range(n):
+        order = list(range(4))
+        if 100 <= i < 120:
+            order = [2, 0, 3, 1]  # the same bodies in another order
+        elif 150 <= i < 160:
+            order = [0, 2, 3]  # one body missing
         bodies = []
-        for j, (b, k) in enumerate(zip(ids, kinds, strict=True)):
+        for j in order:
             x = [rng.normal(), rng.normal() * 1e-6, -0.0, 0.0, 1.5e-9, 3.0, rng.normal() * 1e3][(i + j) % 7]
             vel = None if (i + j) % 3 == 0 else (float(rng.normal()), 0.0)
-            bodies.append(protocol.MocapBody(b, k, (float(x), float(rng.normal())), vel, (i + j) % 5 != 0))
-        out.append(protocol.encode(protocol.MocapFrame(i, 1_700_000_000_000_000_000 + i, tuple(bodies))))
-    out.append(protocol.encode(protocol.MocapFrame(n, 1_700_000_000_000_000_000 + n, ())))
+            valid = (i + j) % 5 != 0
+            bodies.append(protocol.MocapBody(ids[j], kinds[j], (float(x), float(rng.normal())), vel, valid))
+        if i >= 200:  # a body that joins late
+            bodies.append(protocol.MocapBody("t2", "target", (0.5, -0.5), None, True))
+        t = T0 + i * 10_000_000 + (30_000_000 if i % 50 == 7 else 0)  # some frames arrive late
+        out.append(protocol.encode(protocol.MocapFrame(i, t, tuple(bodies))))
+    out.append(protocol.encode(protocol.MocapFrame(n, T0 + n * 10_000_000, ())))
     return out
 
 
-def _slow(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name in ("_mocap_fast", "_command_fast", "_status_fast", "_mission_state_fast"):
-        monkeypatch.setattr(review_mod._Collector, name, lambda self, items: items)
-
-
-def _same_flight(a, b) -> None:
-    assert a.mocap.ids == b.mocap.ids and a.mocap.kinds == b.mocap.kinds
-    for name in ("t_ns", "log_ns", "seq", "valid"):
-        assert np.array_equal(getattr(a.mocap, name), getattr(b.mocap, name)), name
-    assert np.array_equal(a.mocap.pos.view(np.uint64), b.mocap.pos.view(np.uint64))  # -0.0 and NaN alike
-    assert a.commands.keys() == b.commands.keys() and a.status.keys() == b.status.keys()
-    for rid in a.commands:
-        x, y = a.commands[rid], b.commands[rid]
-        assert np.array_equal(x.t_ns, y.t_ns) and np.array_equal(x.log_ns, y.log_ns)
-        assert np.array_equal(x.velocity.view(np.uint64), y.velocity.view(np.uint64))
-        assert x.mode.tolist() == y.mode.tolist()
-    for rid in a.status:
-        x, y = a.status[rid], b.status[rid]
-        assert x.state.tolist() == y.state.tolist() and x.model_sha256 == y.model_sha256
-        assert np.array_equal(x.mocap_age_ms, y.mocap_age_ms, equal_nan=True)
-        assert np.array_equal(x.latency_p99_us, y.latency_p99_us, equal_nan=True)
-        assert (x.dropped, x.malformed, x.auth_rejected) == (y.dropped, y.malformed, y.auth_rejected)
-    assert a.counts == b.counts and a.undecodable == b.undecodable
-
-
-def test_canonical_messages_decode_by_arrays_exactly_as_by_json_loads(tmp_path, monkeypatch):
-    rng = np.random.default_rng(3)
-    msgs = [(keys.mocap(FLEET), f) for f in _frames(rng, 300)]
-    for i in range(200):
+def _commands_and_statuses(rng: np.random.Generator, n: int) -> list[tuple[str, bytes]]:
+    out = []
+    for i in range(n):
         rid = ("r1", "robot-with-a-long-id_0123456789")[i % 2]
         v = (float(rng.normal()), [-0.0, 1e-05, 2.0][i % 3])
         mode = protocol.COMMAND_MODES[i % 4]
-        cmd = protocol.RobotCommand(i, 1_700_000_000_000_000_000 + 7 * i, rid, i % 5, v, mode)
-        msgs.append((keys.robot_cmd(FLEET, rid), protocol.encode(cmd)))
+        t = T0 + 7 * i - (40 if i % 9 == 4 else 0)
+        cmd = protocol.RobotCommand(i, t, rid, i % 5, v, mode)
+        out.append((keys.robot_cmd(FLEET, rid), protocol.encode(cmd)))
         st = protocol.RobotStatus(
             i,
-            1_700_000_000_000_000_000 + 7 * i,
+            t,
             rid,
             protocol.ROBOT_STATES[i % 6],
             None if i % 4 == 0 else float(rng.uniform(0, 50)),
@@ -177,18 +84,79 @@ def test_canonical_messages_decode_by_arrays_exactly_as_by_json_loads(tmp_path, 
             0,
             "ab" * 32 if i % 2 else "",
         )
-        msgs.append((keys.robot_status(FLEET, rid), protocol.encode(st)))
-    path = tmp_path / "canonical.mcap"
+        out.append((keys.robot_status(FLEET, rid), protocol.encode(st)))
+    return out
+
+
+def _by_time(rows: list) -> list:
+    return sorted(rows, key=lambda r: r[1].t_ns)  # stable: file order among equal times
+
+
+def test_the_columns_equal_the_decoded_messages_whatever_bodies_the_frames_list(tmp_path):
+    rng = np.random.default_rng(3)
+    msgs = [(keys.mocap(FLEET), f) for f in _frames(rng, 300)] + _commands_and_statuses(rng, 200)
+    path = tmp_path / "flight.mcap"
     _write(path, msgs)
-    col = review_mod._Collector()
-    review_mod._stream(path, col)
-    assert not col._mocap_slow and not col.commands and not col.status  # all on the array paths
-    fast = read_flight(path)
-    _slow(monkeypatch)
-    _same_flight(fast, read_flight(path))
+    flight = read_flight(path)
+    assert flight.undecodable == {} and flight.complete
+
+    # The expectations, message by message with the protocol's decoder: (log time, message) in file order.
+    logs = [T0 + i * 10_000_000 for i in range(len(msgs))]
+    frames = _by_time(
+        [(lg, protocol.decode_mocap_frame(p)) for lg, (t, p) in zip(logs, msgs, strict=True) if "mocap" in t]
+    )
+    m = flight.mocap
+    assert m.ids == ["r1", "robot-with-a-long-id_0123456789", "t1", "o1", "t2"]
+    assert m.kinds == ["robot", "robot", "target", "obstacle", "target"]
+    assert m.t_ns.tolist() == [f.t_ns for _, f in frames] and (np.diff(m.t_ns) >= 0).all()
+    assert m.seq.tolist() == [f.seq for _, f in frames] and m.log_ns.tolist() == [lg for lg, _ in frames]
+    want_pos = np.full((len(frames), 5, 2), np.nan)
+    want_valid = np.zeros((len(frames), 5), dtype=bool)
+    for i, (_, f) in enumerate(frames):
+        for b in f.bodies:
+            want_pos[i, m.ids.index(b.id)] = b.position_m
+            want_valid[i, m.ids.index(b.id)] = b.valid
+    assert np.array_equal(m.pos.view(np.uint64), want_pos.view(np.uint64))  # bit for bit: -0.0 and NaN too
+    assert np.array_equal(m.valid, want_valid)
+
+    cmds: dict[str, list] = {}
+    sts: dict[str, list] = {}
+    for lg, (topic, payload) in zip(logs, msgs, strict=True):
+        if topic.endswith("/cmd"):
+            c = protocol.decode_robot_command(payload)
+            cmds.setdefault(c.robot_id, []).append((lg, c))
+        elif topic.endswith("/status"):
+            s = protocol.decode_robot_status(payload)
+            sts.setdefault(s.robot_id, []).append((lg, s))
+    assert list(flight.commands) == list(cmds) and list(flight.status) == list(sts)
+    for rid, rows in cmds.items():
+        rows, c = _by_time(rows), flight.commands[rid]
+        assert c.t_ns.tolist() == [x.t_ns for _, x in rows] and c.log_ns.tolist() == [lg for lg, _ in rows]
+        assert c.mode.tolist() == [x.mode for _, x in rows]
+        want = np.array([x.velocity_mps for _, x in rows])
+        assert np.array_equal(c.velocity.view(np.uint64), want.view(np.uint64))
+    for rid, rows in sts.items():
+        rows, s = _by_time(rows), flight.status[rid]
+        assert s.t_ns.tolist() == [x.t_ns for _, x in rows] and s.log_ns.tolist() == [lg for lg, _ in rows]
+        assert s.state.tolist() == [x.state for _, x in rows]
+        nan = float("nan")
+        assert np.array_equal(
+            s.mocap_age_ms,
+            [nan if x.mocap_age_ms is None else x.mocap_age_ms for _, x in rows],
+            equal_nan=True,
+        )
+        assert np.array_equal(
+            s.latency_p99_us,
+            [nan if x.latency_p99_us is None else x.latency_p99_us for _, x in rows],
+            equal_nan=True,
+        )
+        assert s.model_sha256 == {x.model_sha256 for _, x in rows} - {""}
+        assert (s.dropped, s.malformed, s.auth_rejected) == tuple(
+            max(getattr(x, k) for _, x in rows) for k in ("dropped", "malformed", "auth_rejected")
+        )
 
 
-def test_non_canonical_and_malformed_messages_go_to_json_loads_and_are_reported(tmp_path, monkeypatch):
+def test_valid_json_in_any_layout_is_read_and_what_the_decoder_refuses_is_counted_per_topic(tmp_path):
     rng = np.random.default_rng(5)
     frames = _frames(rng, 40)
     spaced = [json.dumps(json.loads(f)).encode() for f in frames[:5]]  # valid JSON, spaces after , and :
@@ -199,25 +167,46 @@ def test_non_canonical_and_malformed_messages_go_to_json_loads_and_are_reported(
         reordered.append(json.dumps(o, separators=(",", ":")).encode())
     bad = [frames[8][:-9], frames[9].replace(b'"position_m":[', b'"position_m":[01', 1), b"{}", b"not json"]
     bad += [frames[10].replace(b'"valid":true', b'"valid":tru', 1)]
+    # JSON that json.loads reads but the protocol refuses: an unknown field, two bodies with one id
+    o = json.loads(frames[11])
+    o["extra"] = 1
+    bad.append(json.dumps(o).encode())
+    o = json.loads(frames[12])
+    o["bodies"] = o["bodies"][:1] * 2
+    bad.append(json.dumps(o).encode())
     cmds = [
-        protocol.encode(protocol.RobotCommand(i, 1_700_000_000_000_000_000 + i, "r1", 0, (0.5, -0.5)))
-        for i in range(6)
+        protocol.encode(protocol.RobotCommand(i, T0 + i, "r1", 0, (0.5, -0.5), mode="run")) for i in range(6)
     ]
     cmds += [
         json.dumps(json.loads(cmds[0]), indent=1).encode(),
         cmds[1].replace(b"0.5", b"+0.5", 1),
         b"[1, 2",
     ]
-    msgs = [(keys.mocap(FLEET), f) for f in frames[11:] + spaced + reordered + bad]
+    state = protocol.MissionState(
+        1, T0, "m1", "RUNNING", "paper", 10.0, 0.5, False, False, {}, {}, None, "running"
+    )
+    states = [protocol.encode(state), protocol.encode(state).replace(b'"paper"', b'"papers"', 1)]
+    msgs = [(keys.mocap(FLEET), f) for f in frames[13:] + spaced + reordered + bad]
     msgs += [(keys.robot_cmd(FLEET, "r1"), c) for c in cmds]
+    msgs += [(keys.mission_state(FLEET), s) for s in states]
     path = tmp_path / "mixed.mcap"
     _write(path, msgs)
-    fast = read_flight(path)
-    assert fast.undecodable == {keys.mocap(FLEET): 5, keys.robot_cmd(FLEET, "r1"): 2}
-    assert any("could not be decoded" in w for w in fast.warnings)
-    assert fast.mocap.t_ns.size == len(frames) - 11 + len(spaced) + len(reordered)
-    _slow(monkeypatch)
-    _same_flight(fast, read_flight(path))
+    flight = read_flight(path)
+    assert flight.undecodable == {
+        keys.mocap(FLEET): len(bad),
+        keys.robot_cmd(FLEET, "r1"): 2,
+        keys.mission_state(FLEET): 1,
+    }
+    assert sum("could not be decoded" in w for w in flight.warnings) == 3
+    assert flight.counts[keys.mocap(FLEET)] == len(frames) - 13 + len(spaced) + len(reordered) + len(bad)
+    # The spaced and reordered frames are the frames they were made of.
+    by_seq = {int(s): i for i, s in enumerate(flight.mocap.seq)}
+    for f in [*frames[:8], *frames[13:]]:
+        frame = protocol.decode_mocap_frame(f)
+        i = by_seq[frame.seq]
+        for b in frame.bodies:
+            assert tuple(flight.mocap.pos[i, flight.mocap.column(b.id)].tolist()) == b.position_m
+    assert flight.commands["r1"].t_ns.size == 7 and [s.seq for _, s in flight.mission_states] == [1]
 
 
 def test_the_assignment_shortcut_equals_the_assigner_on_every_frame():
@@ -229,9 +218,9 @@ def test_the_assignment_shortcut_equals_the_assigner_on_every_frame():
     rp[1100] += 0.5
     assigner = Assigner(n, k)
     dist = np.hypot(rp[:, :, None, 0] - tp[:, None, :, 0], rp[:, :, None, 1] - tp[:, None, :, 1])
-    got = review_mod._assign(assigner, rp, tp, dist)
+    got = assign_frames(assigner, rp, tp, dist)
     want = np.concatenate([assigner(rp[s : s + 500], tp[s : s + 500]) for s in range(0, f, 500)])
-    assert assigner.n_label_vectors >= review_mod._INHERIT_ROWS  # the shortcut ran
+    assert assigner.n_label_vectors >= INHERIT_ROWS  # the shortcut ran
     assert np.array_equal(got, want)
 
 
@@ -241,7 +230,7 @@ def test_group_errors_follow_their_definition_frame_by_frame():
     tp = rng.uniform(-1, 1, (f, k, 2))
     rp = rng.uniform(-1, 1, (f, n, 2))
     groups = rng.integers(-1, k, (f, n))
-    rad_mean, rad_max, spc_mean, spc_max = review_mod._group_errors(rp, tp, groups, rho)
+    rad_mean, rad_max, spc_mean, spc_max = group_errors(rp, tp, groups, rho)
     for i in range(f):
         for c in range(k):
             mem = np.flatnonzero(groups[i] == c)

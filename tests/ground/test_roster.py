@@ -28,7 +28,19 @@ IDS = ("r1", "r2", "r3")
 
 
 def status(rid: str, t_ns: int, state: str = "RUNNING", seq: int = 1) -> RobotStatus:
-    return RobotStatus(seq, t_ns, rid, state, mocap_age_ms=12.0, latency_p99_us=180.0)
+    return RobotStatus(
+        seq,
+        t_ns,
+        rid,
+        state,
+        mocap_age_ms=12.0,
+        latency_p99_us=180.0,
+        latency_p50_us=None,
+        dropped=0,
+        malformed=0,
+        auth_rejected=0,
+        model_sha256="",
+    )
 
 
 def feed_statuses(roster: Roster, clock: ManualClock, rid: str, n: int, period_s: float) -> None:

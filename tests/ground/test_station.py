@@ -25,6 +25,7 @@ from onboard.protocol import MissionState, RawBody, RawMocapFrame
 from onboard.zsession import ZenohSession, load_config
 from tests.conftest import REPO_ROOT, wait_until
 from tests.ground.helpers import FLEET, FakeAgent, Files, Hub, client_session, write_files
+from tests.messages import mission_state
 
 IDS = ("r1", "r2", "r3", "r4", "r5", "r6")
 
@@ -288,7 +289,7 @@ def test_recording_holds_the_mocap_the_mission_state_and_the_mission_events(hub,
 def test_the_live_view_renders_robots_states_rates_and_the_mission():
     from rich.console import Console
 
-    mission = MissionState(
+    mission = mission_state(
         3, 1, "m-1", "RUNNING", "paper", 5.0, elapsed_s=1.5, groups={"r1": "t1"}, robots={"r1": "alive"}
     )
     robots = {
@@ -307,7 +308,7 @@ def test_the_live_view_renders_robots_states_rates_and_the_mission():
 def test_the_change_printer_prints_one_line_per_change_only():
     out = io.StringIO()
     p = ChangePrinter(out)
-    m = MissionState(1, 1, "m-1", "ARMED", "paper", 5.0)
+    m = mission_state(1, 1, "m-1", "ARMED", "paper", 5.0)
     alive = {"r1": RobotHealth("r1", "alive", "", True, "IDLE", 0.1, 0.1, 1.0)}
     for t in range(5):
         p.update(StationView(FLEET, "sim", 0.1 * t, m, alive, 100.0, 10 * (t + 1)))

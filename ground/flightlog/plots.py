@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ground.review import Review, command_latencies
+from ground.flightlog.metrics import command_latencies
+from ground.flightlog.review import Review
 from onboard import spec
 
 MAX_POINTS = 4000  # per line: a 10-minute 100 Hz log has 60 000 frames, more than the figure's pixels
