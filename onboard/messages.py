@@ -512,6 +512,7 @@ _DECODERS: dict[type, msgspec.json.Decoder] = {
 # outermost object (the final brace closes the object that holds it), so the plain decoder is enough there.
 _PLAIN: dict[type, msgspec.json.Decoder] = {cls: msgspec.json.Decoder(cls) for cls in MESSAGE_TYPES.values()}
 _V_LAST = b',"v":%d}' % PROTOCOL_VERSION
+_LIMITS = {cls: size_limit(cls) for cls in MESSAGE_TYPES.values()}
 
 
 def _wire_error(cls: type, exc: msgspec.MsgspecError) -> WireError:
@@ -527,21 +528,17 @@ def _wire_error(cls: type, exc: msgspec.MsgspecError) -> WireError:
 
 def decode(cls: type, payload: bytes | bytearray | memoryview) -> Any:
     """Decode `payload` as a message of type `cls`; raises WireError (a ProtocolError) and nothing else."""
-    decoder = _DECODERS.get(cls)
-    if decoder is None:
+    plain = _PLAIN.get(cls)
+    if plain is None:
         raise _bad(f"not a wire message type: {cls!r:.60}")
-    if not isinstance(payload, (bytes, bytearray, memoryview)):
-        raise _bad(f"{cls.__name__}: payload must be bytes, got {type(payload).__name__}")
-    size = payload.nbytes if isinstance(payload, memoryview) else len(payload)
-    if size > _MAX_BYTES.get(cls, MAX_PAYLOAD_BYTES):
-        raise WireError(
-            "oversized", f"{cls.__name__}: {size} bytes > {_MAX_BYTES.get(cls, MAX_PAYLOAD_BYTES)}"
-        )
+    if type(payload) is not bytes:  # zenoh and mcap hand over bytes; others are copied once
+        if not isinstance(payload, (bytearray, memoryview)):
+            raise _bad(f"{cls.__name__}: payload must be bytes, got {type(payload).__name__}")
+        payload = bytes(payload)
+    if len(payload) > _LIMITS[cls]:
+        raise WireError("oversized", f"{cls.__name__}: {len(payload)} bytes > {_LIMITS[cls]}")
     try:
-        if payload[-len(_V_LAST) :] == _V_LAST:
-            msg = _PLAIN[cls].decode(payload)
-        else:
-            msg = decoder.decode(payload)
+        msg = plain.decode(payload) if payload.endswith(_V_LAST) else _DECODERS[cls].decode(payload)
     except msgspec.MsgspecError as exc:
         raise _wire_error(cls, exc) from None
     except ProtocolError:
@@ -579,20 +576,7 @@ def to_obj(msg: Message) -> dict[str, Any]:
     return msgspec.json.decode(_ENCODER.encode(msg))
 
 
-_FRAME_DECODE = _PLAIN[MocapFrame].decode
-
-
 def decode_mocap_frame(payload: bytes) -> MocapFrame:
-    """`decode(MocapFrame, payload)` with the checks of a good frame inlined (the agents' hot path: every body
-    of the arena at 100 Hz); anything unusual takes `decode`, which words the error."""
-    if type(payload) is bytes and len(payload) <= MAX_PAYLOAD_BYTES and payload.endswith(_V_LAST):
-        try:
-            msg = _FRAME_DECODE(payload)
-        except (msgspec.MsgspecError, ProtocolError):
-            pass
-        else:
-            if type(msg) is MocapFrame:
-                return msg
     return decode(MocapFrame, payload)
 
 
