@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     import zenoh
 
 ROBOT_ROLE = "robot"  # agents declare keys.alive(fleet, ROBOT_ROLE, robot_id)
-DEFAULT_STATUS_PERIOD_S = 0.5  # agents publish status at 2 Hz or more (issue 5)
+DEFAULT_STATUS_PERIOD_S = 0.5  # agents publish status at 2 Hz or more
 STALE_STATUS_PERIODS = 3  # no status for this many status periods: stale (it counts statuses, not frame ages)
 # Agents also publish a status at once on every state change (on top of their periodic one), so a mission
 # start gives bursts milliseconds apart: intervals shorter than this are not a status period and are not

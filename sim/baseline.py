@@ -39,7 +39,7 @@ class NodrlConfig:
     time_horizon_obst_s: float = 0.2  # ORCA horizon for obstacles
     # ORCA horizon against the targets (None: time_horizon_s), so that the robot-robot horizon can change alone
     # (a DAgger stage's expert_robot_horizon_s keeps the targets at 0.2 s). Shortening only this one did not
-    # change success at target speed 0.8 (session 4 sweep); shortening the robot-robot one did (46% -> 76%).
+    # change success at target speed 0.8 (a sweep of the two horizons); shortening the robot-robot one did (46% -> 76%).
     time_horizon_target_s: float | None = None
     safety_margin_m: float = 0.03  # added to the robot radius in ORCA and in the blocked-slot test
     neighbor_dist_m: float = 1.0  # ORCA ignores robots and targets farther than this

@@ -1,6 +1,6 @@
 """The simulated plant without zenoh: pymunk robots, fleeing targets, obstacles and walls, and a mocap emulator.
 
-Stands in for the robots' bases and the motion capture system (issue 7, DESIGN sections 1 and 4); the zenoh
+Stands in for the robots' bases and the motion capture system in HIL runs; the zenoh
 process around it is `sim.plant_node`. Everything here can be stepped in-process, for tests and benches.
 
 World (SI units, world frame, z up; pymunk Space without gravity, no built-in damping):

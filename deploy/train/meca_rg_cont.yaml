@@ -3,8 +3,8 @@
 # speeds on half of the envs; then a consolidation stage at the mission's speed 0.4 that replays every earlier
 # stage's speed on 3/4 of the envs (0.0 12.5%, 0.4 37.5%, 0.8 25%, 1.2 25%), because the 0.8 / 1.2 stages
 # cost the low speeds a few points. Everything but the stages equals meca_rg_ppo.yaml (--restage refuses any
-# other change). Ran in session 2 from runs/meca_rg/checkpoint.pt (the run of meca_rg_ppo.yaml); not shipped,
-# because it lost more at 0.0 / 0.4 than it gained at 0.8 / 1.2 (issue 4's note has the meca eval figures).
+# other change). Run from runs/meca_rg/checkpoint.pt (the run of meca_rg_ppo.yaml); not shipped, because it
+# lost more at 0.0 / 0.4 than it gained at 0.8 / 1.2 in `meca eval`.
 seed: 1
 targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
 paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)

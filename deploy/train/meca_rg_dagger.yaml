@@ -1,5 +1,5 @@
-# The imitation-only model deploy/models/meca_rg_dagger.onnx (issue 4; the mission model for part of session 4),
-# also the first four stages of meca_rg.yaml, which ships. DAgger of the centralized expert (sim.baseline.NodrlPolicy:
+# The imitation-only model deploy/models/meca_rg_dagger.onnx (the warm start of the fleet model), also the
+# first four stages of meca_rg.yaml, which ships. DAgger of the centralized expert (sim.baseline.NodrlPolicy:
 # slots at 0.15 m, target feed-forward, dithering) into the paper's actor (rg, width 128), the target-movement
 # model fitted on the same data (`dagger.train_movement`), through the speed curriculum 0.0 -> 0.4 -> 0.8 with
 # replay of earlier speeds (`mix_previous`), then a consolidation stage at the missions' 0.4; no PPO. From stage

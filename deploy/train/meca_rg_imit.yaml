@@ -1,4 +1,4 @@
-# Imitation only (issue 4, session 3): how close does DAgger of the tuned NODRL expert get to the expert's own
+# Imitation only: how close does DAgger of the tuned NODRL expert get to the expert's own
 # 99.3 / 98.4% at 0.0 / 0.4 (`meca eval --policy expert`) when it trains longer and fits the movement model too?
 # PPO from the imitated model kept lowering the low speeds (meca_rg_cont.yaml, meca_rg_lag.yaml), so this run
 # measures the imitation ceiling first. Same actor as meca_rg_ppo.yaml (rg, width 128).

@@ -1,5 +1,5 @@
 # deploy/train/meca_rg_dagger.yaml with the entity encoders reading velocities too (`use_entity_velocity: true`;
-# the paper's f2..f4 see positions only). A question for issue 4: how much of the gap between the imitated
+# the paper's f2..f4 see positions only). The question it answers: how much of the gap between the imitated
 # actor (97.2 / 95.5% at 0.0 / 0.4) and its expert (99.3-99.7%) is the actor not seeing the neighbours' and
 # targets' velocities that the expert uses? The observation already carries them (the agents estimate them from
 # the mocap frames); the network ignores them unless this switch is on. One fresh run of all four stages.

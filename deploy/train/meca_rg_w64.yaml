@@ -1,6 +1,6 @@
-# meca_rg_ppo.yaml at width 64 instead of the printed 128 (issue 4 allows a narrower actor, reported beside the
-# reference), with dagger.train_movement on (without it this width collapsed at the start of PPO). Tried for the
-# onboard inference budget of issue 5; measured: about as slow per 10 Hz call as width 128 (README "Benchmarks").
+# meca_rg_ppo.yaml at width 64 instead of the printed 128 (a narrower actor, reported beside the reference),
+# with dagger.train_movement on (without it this width collapsed at the start of PPO). Tried for the onboard
+# inference budget; measured: about as slow per 10 Hz call as width 128 (README "Benchmarks").
 seed: 1
 targets: mpe-f5  # the escape dynamics it ran on (onboard/targets.py)
 paper_pairs: all  # the success test it ran with (sim/task.py paper_all_pairs)
