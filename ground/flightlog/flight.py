@@ -10,9 +10,13 @@ complete record, with a warning saying what is missing; a corrupt chunk is skipp
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import operator
 import os
+import pickle
+import signal
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,6 +98,86 @@ def _damage_warnings(st: ReadState, orphans: int) -> list[str]:
     return out
 
 
+# A flight of at least this many mocap frames has them decoded by a forked worker process while this one
+# decodes the other topics (`_MocapWorker`); below it the fork costs more than it saves.
+PARALLEL_MIN_FRAMES = 10_000
+
+
+def _parallel_ok(n_frames: int) -> bool:
+    """Whether a forked worker may decode the mocap frames: Linux (fork, and /proc to count threads), a
+    second CPU for this process, and no thread in it but this one, Python's or native (zenoh's runtime):
+    a child forked from a threaded process can deadlock on a lock another thread held."""
+    if n_frames < PARALLEL_MIN_FRAMES or not sys.platform.startswith("linux"):
+        return False
+    try:
+        return len(os.sched_getaffinity(0)) >= 2 and len(os.listdir("/proc/self/task")) == 1
+    except OSError:
+        return False
+
+
+class _MocapWorker:
+    """`columns.mocap_series` of a flight's frames in a forked child, while the parent decodes the rest.
+
+    The child inherits the frames (copy-on-write), decodes them with the same decoder, sends the MocapSeries
+    and its refused counts back pickled through a pipe and exits with os._exit (no atexit handlers, no
+    flush of the parent's buffers). Measured on the 10-minute benchmark flight (`meca bench review`, 60 000
+    frames) on a 2-core VM: docs/results.md. Any failure of the child makes `result` None, and the parent
+    decodes the frames itself."""
+
+    def __init__(self, pid: int, fd: int) -> None:
+        self._pid, self._fd = pid, fd
+
+    @classmethod
+    def start(cls, frames: list[Message]) -> _MocapWorker | None:
+        try:
+            r, w = os.pipe()
+        except OSError:
+            return None
+        try:
+            pid = os.fork()
+        except OSError:
+            os.close(r)
+            os.close(w)
+            return None
+        if pid == 0:  # the child: decode, send, exit; never return into the caller's code
+            status = 1
+            try:
+                os.close(r)
+                refused: dict[int, int] = {}
+                series = columns.mocap_series(frames, refused)
+                with os.fdopen(w, "wb") as out:
+                    pickle.dump((series, refused), out, protocol=pickle.HIGHEST_PROTOCOL)
+                status = 0
+            finally:
+                os._exit(status)
+        os.close(w)
+        return cls(pid, r)
+
+    def result(self) -> tuple[MocapSeries | None, dict[int, int]] | None:
+        """What the child decoded, None when it failed. Reaps the child."""
+        with os.fdopen(self._fd, "rb") as inp:
+            data = inp.read()  # until the child closes its end: it sent everything, or it died
+        try:
+            exited_ok = os.waitpid(self._pid, 0)[1] == 0
+        except ChildProcessError:  # reaped elsewhere (SIGCHLD ignored): the pickle's end says if it finished
+            exited_ok = True
+        if not exited_ok or not data:
+            return None
+        try:
+            return pickle.loads(data)
+        except (pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+            return None
+
+    def kill(self) -> None:
+        """Stop and reap the child (the parent is leaving early)."""
+        with contextlib.suppress(OSError):
+            os.kill(self._pid, signal.SIGKILL)
+        with contextlib.suppress(OSError):
+            os.close(self._fd)
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(self._pid, 0)
+
+
 def read_flight(path: str | os.PathLike[str]) -> Flight:
     """Decode a flight log (complete, recovered or truncated) into a Flight; never raises for a truncated file.
 
@@ -144,13 +228,27 @@ def read_flight(path: str | os.PathLike[str]) -> Flight:
         raise ReviewError(f"{path}: no messages in the file ({st.size} bytes)")
 
     refused: dict[int, int] = {}  # channel id -> messages that did not decode
-    mocap = columns.mocap_series(by_kind.pop(keys.MOCAP, []), refused)
-    commands = columns.command_series(by_kind.pop(keys.CMD, []), refused)
-    status = columns.status_series(by_kind.pop(keys.STATUS, []), refused)
-    states = columns.mission_states(by_kind.pop(keys.MISSION_STATE, []), refused)
-    events = columns.log_events(by_kind.pop("log", []), refused)
-    mission_cmds = columns.mission_commands(by_kind.pop(keys.MISSION, []))
-    mission_cmds += [(m.log_time, None) for m in mission_raw]
+    frames = by_kind.pop(keys.MOCAP, [])
+    worker = _MocapWorker.start(frames) if _parallel_ok(len(frames)) else None
+    try:
+        commands = columns.command_series(by_kind.pop(keys.CMD, []), refused)
+        status = columns.status_series(by_kind.pop(keys.STATUS, []), refused)
+        states = columns.mission_states(by_kind.pop(keys.MISSION_STATE, []), refused)
+        events = columns.log_events(by_kind.pop("log", []), refused)
+        mission_cmds = columns.mission_commands(by_kind.pop(keys.MISSION, []))
+        mission_cmds += [(m.log_time, None) for m in mission_raw]
+    except BaseException:
+        if worker is not None:
+            worker.kill()
+        raise
+    decoded = worker.result() if worker is not None else None
+    if decoded is None:  # no worker, or it failed: decode here
+        mocap = columns.mocap_series(frames, refused)
+    else:
+        mocap, worker_refused = decoded
+        for channel_id, n in worker_refused.items():
+            refused[channel_id] = refused.get(channel_id, 0) + n
+    del frames
     undecodable: dict[str, int] = {}
     for channel_id, n in refused.items():
         topic = channels[channel_id].topic
