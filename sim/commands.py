@@ -133,7 +133,7 @@ def register(sub, fmt) -> None:
             "Start a zenoh router, the pymunk plant, one onboard agent per enabled robot and, per mission, a\n"
             "ground station that records an MCAP flight log; all are separate processes talking zenoh on\n"
             "127.0.0.1. Reports the success rate (paper and strict criteria), mission length, contacts,\n"
-            "minimum separations and command latency. Faults come from a YAML file (see sim/hil.py)."
+            "minimum separations and command latency. Faults come from a YAML file (see sim/faults.py)."
         ),
         epilog="examples:\n  meca hil --missions 5 --seed 1\n"
         "  meca hil --missions 1 --faults deploy/faults/estop.yaml --json",
@@ -237,7 +237,7 @@ def _lockstep(args) -> int:
 
     from onboard.config import load_fleet, load_mission
     from sim.lockstep import lockstep_eval, result_json
-    from sim.plant import PlantParams
+    from sim.scene import PlantParams
 
     fleet, mission = load_fleet(args.fleet), load_mission(args.mission)
     model = Path(args.model) if args.model else mission.model
@@ -332,8 +332,8 @@ def _register_plant(sim_sub, fmt) -> None:
 def _plant(args) -> int:
     from pathlib import Path
 
-    from sim.plant import PlantParams
     from sim.plant_node import NodeOptions, Occlusion, run_plant_node
+    from sim.scene import PlantParams
 
     return run_plant_node(
         NodeOptions(
@@ -486,7 +486,8 @@ def add_hil_args(p, out_default: str = "runs/hil") -> None:
 def _hil_options(args, missions: int, view: bool, log):
     from pathlib import Path
 
-    from sim.hil import FaultPlan, HilOptions, load_faults
+    from sim.faults import FaultPlan, load_faults
+    from sim.hil import HilOptions
 
     return HilOptions(
         fleet=Path(args.fleet),
@@ -564,7 +565,7 @@ def _bench_env(args) -> int:
 
 def _bench_plant(args) -> int:
     from onboard.errors import MecaError
-    from sim.plant import run_plant_bench
+    from sim.bench_plant import run_plant_bench
 
     try:
         counts = tuple(int(x) for x in args.robots.split(",") if x.strip())

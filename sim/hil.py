@@ -4,13 +4,14 @@ One run starts a zenoh router, the plant (`meca sim plant`), one agent per enabl
 for every mission, a ground station (`meca ground --start --once --record`), all as real processes that only
 talk zenoh (clients of the router on 127.0.0.1). Between missions the plant is reset to a new seed; agents are
 restarted only when a mission killed or e-stopped them (e-stop is latched for the life of an agent). Faults come
-from a YAML file (see `load_faults`); each applied fault is reported with its clock time (`t_ns`, the clock
-every process of the run shares, so it compares with the MCAP's log times).
+from a YAML file (see `sim.faults.load_faults`); each applied fault is reported with its clock time (`t_ns`,
+the clock every process of the run shares, so it compares with the MCAP's log times).
 
 Clean-up: every child runs in its own process group and is ended, SIGTERM to the group then SIGKILL, whatever
 happens: a mission that fails, a child that dies (the router, the plant or an agent exiting on its own is an
 error that names the process, its exit code and the last line of its log, `HilError`), an exception, or a
-SIGTERM / SIGHUP / SIGINT to `meca hil` itself (turned into KeyboardInterrupt so the clean-up runs).
+SIGTERM / SIGHUP / SIGINT to `meca hil` itself (turned into KeyboardInterrupt so the clean-up runs). The
+processes and signals are handled by `sim.children`.
 
 Outcome of a mission: the ground station's last MissionState (paper and strict success, elapsed time) and the
 plant's ground truth (contacts by kind, minimum separations, command latency).
@@ -21,16 +22,11 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
 import socket
-import subprocess
-import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import yaml
 
 from onboard import keys
 from onboard.clock import Clock, clock_from_env
@@ -38,86 +34,16 @@ from onboard.config import fleet_key, load_fleet, load_mission
 from onboard.errors import ConfigError, MecaError
 from onboard.model import file_sha256
 from onboard.protocol import MissionCommand, MissionSigner, WireError, decode_mission_state, encode
+from sim.children import Children, ignore_stop_signals, signals_interrupt
+from sim.faults import Fault, FaultPlan
 
-FAULT_KINDS = ("dropout", "latency", "noise", "occlude", "kill_agent", "estop", "stray_command")
 ESTOP_RESEND_S = 0.5  # a fault e-stop is re-sent, freshly signed, for this long [s] (as `meca mission estop`)
 ESTOP_RESEND_PERIOD_S = 0.05
 LOOP_S = 0.01  # the orchestrator's loop period [s, clock time]
-STOP_TIMEOUT_S = 2.0  # SIGTERM to a child's group, then SIGKILL after this long [s, wall time]
 
 
 class HilError(MecaError):
     """A process of the HIL run could not start or died: the message names it, its exit code and its log."""
-
-
-@dataclass(frozen=True)
-class Fault:
-    """One fault: `at_s` seconds after the mission starts RUNNING (clock time)."""
-
-    at_s: float
-    kind: str
-    duration_s: float = 0.0
-    value: float | None = None  # dropout [%], latency [ms], noise [mm]
-    body: str = ""  # occlude: the mocap body name
-    robot: str = ""  # kill_agent: the robot id
-    command: str = "estop"  # stray_command: the kind of the unsigned command
-
-
-@dataclass(frozen=True)
-class FaultPlan:
-    faults: tuple[Fault, ...] = ()
-    missions: tuple[int, ...] | None = None  # mission indices that get the faults (None: every mission)
-
-    def for_mission(self, index: int) -> tuple[Fault, ...]:
-        return self.faults if self.missions is None or index in self.missions else ()
-
-
-def load_faults(path: Path) -> FaultPlan:
-    """Fault YAML: `faults: [{at_s, kind, duration_s?, value?, body?, robot?, command?}, ...]`, `missions: [i]`.
-
-    kinds: dropout (mocap dropout burst, value = % of frames, default 100), latency (added mocap latency, value
-    ms), noise (mocap noise, value mm), occlude (one body), kill_agent (kill -9 of one agent process), estop
-    (an e-stop signed with the fleet key by another sender than the ground station, `hil`, re-sent freshly
-    signed every 50 ms for 0.5 s as `meca mission estop` does; sent from this process so that it lands at
-    at_s, not after a new process has started), stray_command (an unsigned mission command from another
-    process: the agents must ignore it).
-    """
-    try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: YAML syntax error: {str(exc).splitlines()[0]}") from None
-    if not isinstance(data, dict) or set(data) - {"faults", "missions"}:
-        raise ConfigError(f"{path}: expected the keys faults and missions only")
-    faults = []
-    known = {f for f in Fault.__dataclass_fields__}
-    for i, raw in enumerate(data.get("faults") or []):
-        where = f"{path}: faults[{i}]"
-        if not isinstance(raw, dict):
-            raise ConfigError(f"{where}: expected a mapping")
-        unknown = set(raw) - known
-        if unknown:
-            raise ConfigError(f"{where}.{sorted(unknown)[0]}: unknown key")
-        if raw.get("kind") not in FAULT_KINDS:
-            raise ConfigError(
-                f"{where}.kind: expected one of {', '.join(FAULT_KINDS)}, got {raw.get('kind')!r}"
-            )
-        at = raw.get("at_s")
-        if not isinstance(at, (int, float)) or isinstance(at, bool) or at < 0:
-            raise ConfigError(f"{where}.at_s: expected a number >= 0, got {at!r}")
-        try:
-            faults.append(Fault(**{**raw, "at_s": float(at)}))
-        except TypeError as exc:
-            raise ConfigError(f"{where}: {exc}") from None
-    missions = data.get("missions")
-    if missions is not None and not (
-        isinstance(missions, list) and all(isinstance(m, int) for m in missions)
-    ):
-        raise ConfigError(f"{path}: missions: expected a list of mission indices")
-    return FaultPlan(
-        tuple(sorted(faults, key=lambda f: f.at_s)), None if missions is None else tuple(missions)
-    )
 
 
 @dataclass(frozen=True)
@@ -164,135 +90,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def log_tail(path: Path, max_chars: int = 300) -> str:
-    """The last non-empty line of a log file (where a failed `meca` command says why), "" when none."""
-    try:
-        with open(path, "rb") as fh:
-            fh.seek(max(0, os.path.getsize(path) - 8192))
-            lines = fh.read().decode("utf-8", "replace").splitlines()
-    except OSError:
-        return ""
-    for line in reversed(lines):
-        if line.strip():
-            return line.strip()[:max_chars]
-    return ""
-
-
-class Children:
-    """Child processes of the run: each in its own session (process group), output to a log file, all ended
-    at close (SIGTERM to the group, SIGKILL after STOP_TIMEOUT_S)."""
-
-    def __init__(self, log_dir: Path, env: dict[str, str]) -> None:
-        self.log_dir = log_dir
-        self.env = env
-        self.procs: dict[str, subprocess.Popen] = {}
-        self._logs: dict[str, object] = {}
-
-    def log_path(self, name: str) -> Path:
-        return self.log_dir / f"{name}.log"
-
-    def start(self, name: str, args: list[str], *, stdout_to_terminal: bool = False) -> subprocess.Popen:
-        """`python -m onboard ARGS` as child `name`; its output (stderr only, with stdout_to_terminal) goes to
-        LOG_DIR/name.log."""
-        log = open(self.log_path(name), "ab")  # noqa: SIM115 (closed when the process is stopped)
-        try:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "onboard", *args],
-                stdout=None if stdout_to_terminal else log,
-                stderr=log if stdout_to_terminal else subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                env=self.env,
-                start_new_session=True,
-            )
-        except BaseException:
-            log.close()
-            raise
-        self.procs[name] = proc
-        self._logs[name] = log
-        return proc
-
-    def exited(self) -> dict[str, int]:
-        """{name: exit code} of the children that have ended (and were not stopped by us)."""
-        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
-
-    def describe(self, name: str, rc: int | None) -> str:
-        """One line: who exited how, the last line of its log, and where the log is."""
-        how = f"was killed by signal {-rc}" if rc is not None and rc < 0 else f"exited with code {rc}"
-        tail = log_tail(self.log_path(name)).removeprefix("meca: error: ")
-        return f"{name} {how}{': ' + tail if tail else ''} (log: {self.log_path(name)})"
-
-    def stop(self, name: str, timeout_s: float = STOP_TIMEOUT_S) -> int | None:
-        """End child `name` and its process group (SIGTERM, then SIGKILL); its exit code (None: unknown)."""
-        proc = self.procs.pop(name, None)
-        if proc is None:
-            return None
-        try:
-            if proc.poll() is None:
-                _signal_group(proc, signal.SIGTERM)
-                try:
-                    proc.wait(timeout_s)
-                except subprocess.TimeoutExpired:
-                    _signal_group(proc, signal.SIGKILL)
-                    proc.wait(5.0)
-            else:
-                _signal_group(proc, signal.SIGKILL)  # anything it left in its group goes too
-        finally:
-            log = self._logs.pop(name, None)
-            if log is not None:
-                log.close()  # type: ignore[attr-defined]
-        return proc.returncode
-
-    def kill9(self, name: str) -> bool:
-        """kill -9 of child `name` (the process only, as a crash would); True when it was running."""
-        proc = self.procs.get(name)
-        if proc is None or proc.poll() is not None:
-            return False
-        proc.kill()
-        return True
-
-    def close(self) -> None:
-        """End every child: SIGTERM to all groups at once, then wait, then SIGKILL to what is left."""
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                _signal_group(proc, signal.SIGTERM)
-        for name in list(self.procs):
-            self.stop(name)
-
-
-def _signal_group(proc: subprocess.Popen, sig: int) -> None:
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, sig)  # start_new_session: the group id is the child's pid
-
-
-_STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)
-
-
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
-
-
-@contextlib.contextmanager
-def _signals_interrupt() -> Iterator[None]:
-    """SIGTERM and SIGHUP raise KeyboardInterrupt (as SIGINT does) in the main thread, so the clean-up in
-    `finally` runs when someone stops `meca hil`; the previous handlers are back afterwards."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.signal(sig, _interrupt) for sig in _STOP_SIGNALS}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-def _ignore_stop_signals() -> None:
-    """During the clean-up a second Ctrl-C must not leave children behind (the clean-up is bounded)."""
-    if threading.current_thread() is threading.main_thread():
-        for sig in _STOP_SIGNALS:
-            signal.signal(sig, signal.SIG_IGN)
 
 
 def _write_zenoh_configs(folder: Path, port: int) -> tuple[Path, Path]:
@@ -508,7 +305,7 @@ def run_hil(opts: HilOptions) -> dict:
     kids = Children(out / "logs", env)
     results: list[MissionResult] = []
     observer = None
-    with _signals_interrupt():
+    with signals_interrupt():
         try:
             kids.start("router", ["router", "--zenoh", str(router_cfg)])
             _wait_listening(port, kids, "router", clock, opts.ready_timeout_s)  # clients give up at once
@@ -542,7 +339,7 @@ def run_hil(opts: HilOptions) -> dict:
                 if m + 1 < opts.missions:
                     _restart_agents(run, res)
         finally:
-            _ignore_stop_signals()
+            ignore_stop_signals()
             if observer is not None:
                 with contextlib.suppress(Exception):  # the children must go whatever zenoh says
                     observer.close()

@@ -29,7 +29,8 @@ from onboard.agent import FrameReader, VelocityEstimator
 from onboard.config import FleetConfig, MissionConfig, RobotConfig
 from onboard.controller import Controller, Step
 from onboard.model import PolicyModel
-from sim.plant import Plant, PlantParams, Scene
+from sim.plant import Plant
+from sim.scene import PlantParams, Scene
 from sim.task import Assigner, success
 
 __all__ = [

@@ -1,7 +1,9 @@
-"""The simulated plant without zenoh: pymunk robots, fleeing targets, obstacles and walls, and a mocap emulator.
+"""The simulated plant without zenoh: pymunk robots, fleeing targets, obstacles and walls.
 
-Stands in for the robots' bases and the motion capture system in HIL runs; the zenoh
-process around it is `sim.plant_node`. Everything here can be stepped in-process, for tests and benches.
+Stands in for the robots' bases and the motion capture system in HIL runs; the zenoh process around it is
+`sim.plant_node`. Everything here can be stepped in-process, for tests and benches. The scene it holds and its
+physics parameters are `sim.scene` (`Scene`, `PlantParams`); the mocap emulator that turns its positions into
+frames is `sim.mocap`; its bench is `sim.bench_plant`.
 
 World (SI units, world frame, z up; pymunk Space without gravity, no built-in damping):
 
@@ -36,11 +38,8 @@ new touch of two shapes, counted per kind and per pair); minimum surface gaps [m
 radii, negative when overlapping) between robots, robot-obstacle, robot-target and robot-wall, now and since
 the last reset, checked after every `advance_to`.
 
-Mocap (`MocapEmulator`): a `RawMocapFrame` (positions only, by rigid-body name, as a real system sends) per
-capture, with Gaussian noise per axis (sigma `noise_mm`), independent frame dropout (`dropout_pct` percent of
-frames, their seq numbers skipped, as a lost frame looks downstream), a publication delay (`latency_ms`,
-frames keep their capture t_ns and their order), and fault windows: one body occluded (absent from the
-frames) for an interval, dropout bursts, extra latency and a noise change.
+Mocap (`sim.mocap.MocapEmulator`): raw frames of the positions per capture, with noise, dropout, a publication
+delay and fault windows (occlusion, dropout bursts, extra latency, a noise change).
 
 Fault control message (`PlantControl`, JSON on `onboard.keys.plant_control(fleet)`; decoded strictly by
 `decode_control`, which raises only `onboard.protocol.WireError`):
@@ -64,12 +63,9 @@ HIL reports, see `Plant.truth` for the layout; `decode_truth` checks it.
 
 from __future__ import annotations
 
-import collections
 import math
-import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -78,40 +74,19 @@ import pymunk.batch
 
 from onboard import protocol
 from onboard.errors import ConfigError
-from onboard.messages import (
-    CONTROL_ACTIONS,
-    PlantControl,
-    PlantTruth,
-    RawBody,
-    RawMocapFrame,
-    decode,
-    encode,
-)
-from onboard.spec import DAMPING, DT_S, MASS_KG, SPAWN_SIDE_M
-from onboard.targets import DEFAULT_TARGETS, TargetDynamics, parse_targets
+from onboard.messages import CONTROL_ACTIONS, PlantControl, PlantTruth, decode, encode
 from sim.escape import make_escape
-
-if TYPE_CHECKING:
-    from onboard.config import FleetConfig, MissionConfig
+from sim.scene import PlantParams, Scene, spawn_layout
 
 __all__ = [
     "CONTACT_KINDS",
     "CONTROL_ACTIONS",
-    "MocapEmulator",
-    "MocapParams",
-    "ObstacleSpec",
     "Plant",
     "PlantControl",
-    "PlantParams",
-    "RobotSpec",
-    "Scene",
-    "TargetSpec",
     "decode_control",
     "decode_truth",
     "encode_control",
     "encode_truth",
-    "run_plant_bench",
-    "spawn_layout",
 ]
 
 TRUTH_VERSION = 1
@@ -141,202 +116,6 @@ _PAIRS = {
 _MAX_PAIRS = 4096
 # The escape rule sees at most this many robots per target (all of them up to this fleet size, as the env).
 ESCAPE_MAX_ROBOTS = 16  # distinct contact pairs kept by name (the counts per kind are always complete)
-
-
-# --- Configuration ------------------------------------------------------------------------------------------
-
-
-def _check(ok: bool, message: str) -> None:
-    if not ok:
-        raise ConfigError(message)
-
-
-@dataclass(frozen=True)
-class PlantParams:
-    """Physics of the plant (see the module doc for why each default)."""
-
-    substep_hz: float = 400.0  # physics substeps per second of simulated time [Hz]
-    robot_mass_kg: float = 1.0  # mass of every robot [kg]
-    motor_tau_s: float = 0.05  # time constant of the base's velocity loop [s]
-    cmd_timeout_s: float = 0.3  # a command older than this [s] no longer counts: the base brakes
-    target_mass_kg: float = MASS_KG  # mass of every target [kg]
-    target_drag_per_s: float = -math.log(1.0 - DAMPING) / DT_S  # MPE damping as a drag rate [1/s]
-    escape_period_s: float = DT_S  # the escape direction is recomputed this often [s]
-    elasticity: float = 0.0  # of every contact
-    friction: float = 0.0  # of every contact
-    collision_slop_m: float = 1e-4  # overlap pymunk allows before pushing apart [m]
-    wall_thickness_m: float = 0.05  # of the arena walls [m]
-    spawn_side_m: float = SPAWN_SIDE_M  # robots and targets spawn in this square centred at the origin [m]
-
-    def __post_init__(self) -> None:
-        _check(
-            200.0 <= self.substep_hz <= 10_000.0, f"substep_hz must be in [200, 10000], got {self.substep_hz}"
-        )
-        for name in ("robot_mass_kg", "motor_tau_s", "cmd_timeout_s", "target_mass_kg", "escape_period_s"):
-            value = getattr(self, name)
-            _check(0.0 < value < 1e6, f"{name} must be positive and finite, got {value}")
-        for name in ("target_drag_per_s", "elasticity", "friction"):
-            value = getattr(self, name)
-            _check(0.0 <= value < 1e6, f"{name} must be >= 0 and finite, got {value}")
-        _check(
-            0.0 < self.collision_slop_m < 0.01,
-            f"collision_slop_m must be in (0, 0.01), got {self.collision_slop_m}",
-        )
-        _check(
-            0.0 < self.wall_thickness_m < 10.0,
-            f"wall_thickness_m must be in (0, 10), got {self.wall_thickness_m}",
-        )
-        _check(0.0 < self.spawn_side_m < 1e3, f"spawn_side_m must be positive, got {self.spawn_side_m}")
-
-
-@dataclass(frozen=True)
-class RobotSpec:
-    """One robot: fleet id, mocap body name, disc radius [m], speed [m/s] and acceleration [m/s^2] limits."""
-
-    id: str
-    body: str
-    radius_m: float = 0.05
-    max_speed_mps: float = 1.0
-    max_accel_mps2: float = 8.0
-
-
-@dataclass(frozen=True)
-class TargetSpec:
-    """One target: mission id, mocap body name, disc radius [m]."""
-
-    id: str
-    body: str
-    radius_m: float = 0.05
-
-
-@dataclass(frozen=True)
-class ObstacleSpec:
-    """One static obstacle: id, centre [m] and radius [m]."""
-
-    id: str
-    position_m: tuple[float, float]
-    radius_m: float = 0.08
-
-
-@dataclass(frozen=True)
-class Scene:
-    """What the plant holds: robots, targets, obstacles, the arena box [m], the targets' speed cap [m/s] and
-    their escape preset (onboard.targets: an alias, a name or a TargetDynamics; stored parsed)."""
-
-    robots: tuple[RobotSpec, ...]
-    targets: tuple[TargetSpec, ...] = ()
-    obstacles: tuple[ObstacleSpec, ...] = ()
-    arena_x_m: tuple[float, float] = (-1.5, 1.5)
-    arena_y_m: tuple[float, float] = (-1.5, 1.5)
-    target_max_speed_mps: float = 0.4
-    target_escape: str | TargetDynamics = DEFAULT_TARGETS
-
-    def __post_init__(self) -> None:
-        try:
-            object.__setattr__(self, "target_escape", parse_targets(self.target_escape))
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
-        _check(len(self.robots) >= 1, "the plant needs at least one robot")
-        ids = [s.id for s in (*self.robots, *self.targets, *self.obstacles)]
-        _check(len(set(ids)) == len(ids), f"duplicate id among robots, targets and obstacles: {ids}")
-        names = [s.body for s in (*self.robots, *self.targets)]
-        _check(len(set(names)) == len(names), f"duplicate mocap body name: {names}")
-        _check(
-            self.arena_x_m[0] < self.arena_x_m[1] and self.arena_y_m[0] < self.arena_y_m[1],
-            f"arena must be [min, max] with min < max, got {self.arena_x_m}, {self.arena_y_m}",
-        )
-        _check(0.0 <= self.target_max_speed_mps <= 100.0, "target_max_speed_mps must be in [0, 100]")
-
-    @classmethod
-    def from_configs(cls, fleet: FleetConfig, mission: MissionConfig) -> Scene:
-        """The enabled robots of a fleet file and the targets, obstacles and arena of a mission file."""
-        return cls(
-            robots=tuple(
-                RobotSpec(r.id, r.body, r.radius_m, r.max_speed_mps, r.max_accel_mps2)
-                for r in fleet.enabled_robots
-            ),
-            targets=tuple(TargetSpec(t.id, t.body, t.radius_m) for t in mission.targets),
-            obstacles=tuple(ObstacleSpec(o.id, tuple(o.position_m), o.radius_m) for o in mission.obstacles),
-            arena_x_m=tuple(mission.arena.x_m),
-            arena_y_m=tuple(mission.arena.y_m),
-            target_max_speed_mps=mission.target_max_speed_mps,
-            target_escape=mission.target_escape,
-        )
-
-    @property
-    def movers(self) -> tuple[RobotSpec | TargetSpec, ...]:
-        """Robots then targets: the plant's entity order."""
-        return (*self.robots, *self.targets)
-
-    @property
-    def body_names(self) -> tuple[str, ...]:
-        """Mocap body names of the robots then the targets."""
-        return tuple(s.body for s in self.movers)
-
-
-# --- Spawning -----------------------------------------------------------------------------------------------
-
-_WHOLE_LAYOUT_MAX_BODIES = 16  # above this, whole-layout rejection is hopeless: place bodies one by one
-
-
-def spawn_layout(
-    rng: np.random.Generator,
-    radii_m: np.ndarray,
-    low_m: tuple[float, float],
-    high_m: tuple[float, float],
-    fixed_pos_m: np.ndarray | None = None,
-    fixed_radii_m: np.ndarray | None = None,
-    *,
-    rounds: int = 2000,
-    batch: int = 64,
-) -> np.ndarray:
-    """Centres (E, 2) [m] uniform in the box [low, high] such that no two discs and no disc and fixed disc overlap.
-
-    Up to 16 bodies: rejection of whole layouts (as `sim.vecenv.spawn_positions`, the uniform distribution
-    conditioned on no overlap, here also with the fixed discs, e.g. the mission's obstacles), `batch` layouts
-    per round. More bodies, or no layout found: random sequential placement (each body uniform among the
-    places its predecessors left free). Raises ConfigError when the bodies do not fit.
-    """
-    radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
-    e = radii.size
-    fpos = (
-        np.zeros((0, 2)) if fixed_pos_m is None else np.asarray(fixed_pos_m, dtype=np.float64).reshape(-1, 2)
-    )
-    frad = np.zeros(0) if fixed_radii_m is None else np.asarray(fixed_radii_m, dtype=np.float64).reshape(-1)
-    lo, hi = np.asarray(low_m, dtype=np.float64), np.asarray(high_m, dtype=np.float64)
-    if e == 0:
-        return np.zeros((0, 2))
-    if np.any(lo > hi):
-        raise ConfigError(f"no room to spawn: box {tuple(lo)}..{tuple(hi)}")
-    if e <= _WHOLE_LAYOUT_MAX_BODIES:
-        ia, ib = np.triu_indices(e, k=1)
-        min_pair = radii[ia] + radii[ib]
-        min_fixed = radii[:, None] + frad[None, :]
-        for _ in range(rounds):
-            draw = rng.uniform(lo, hi, size=(batch, e, 2))
-            d = draw[:, ia] - draw[:, ib]
-            ok = np.all(np.hypot(d[..., 0], d[..., 1]) >= min_pair, axis=1)
-            if frad.size:
-                df = draw[:, :, None, :] - fpos[None, None]
-                ok &= np.all(np.hypot(df[..., 0], df[..., 1]) >= min_fixed, axis=(1, 2))
-            if ok.any():
-                return draw[int(np.argmax(ok))]
-    placed_pos, placed_rad = list(fpos), list(frad)
-    out = np.empty((e, 2))
-    for i in range(e):
-        for _ in range(10_000):
-            p = rng.uniform(lo, hi)
-            if not placed_rad:
-                break
-            d = np.hypot(*(np.asarray(placed_pos) - p).T)
-            if np.all(d >= np.asarray(placed_rad) + radii[i]):
-                break
-        else:
-            raise ConfigError(f"could not place {e} bodies without overlap in {tuple(lo)}..{tuple(hi)}")
-        out[i] = p
-        placed_pos.append(p)
-        placed_rad.append(radii[i])
-    return out
 
 
 # --- The plant ----------------------------------------------------------------------------------------------
@@ -818,243 +597,3 @@ def encode_control(c: PlantControl) -> bytes:
 def decode_control(payload: bytes) -> PlantControl:
     """Strict decode of a control message; raises only WireError (reason malformed, oversized or version)."""
     return decode(PlantControl, payload)
-
-
-# --- Mocap emulation ----------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class MocapParams:
-    """The simulated mocap system: frame rate [Hz], position noise sigma per axis [mm], publication delay [ms],
-    percent of frames dropped (independently)."""
-
-    rate_hz: float = 100.0
-    noise_mm: float = 0.0
-    latency_ms: float = 0.0
-    dropout_pct: float = 0.0
-
-    def __post_init__(self) -> None:
-        _check(1.0 <= self.rate_hz <= 2000.0, f"mocap rate_hz must be in [1, 2000], got {self.rate_hz}")
-        _check(0.0 <= self.noise_mm <= 1000.0, f"noise_mm must be in [0, 1000], got {self.noise_mm}")
-        _check(0.0 <= self.latency_ms <= 10_000.0, f"latency_ms must be in [0, 10000], got {self.latency_ms}")
-        _check(0.0 <= self.dropout_pct <= 100.0, f"dropout_pct must be in [0, 100], got {self.dropout_pct}")
-
-    @property
-    def period_ns(self) -> int:
-        return round(1e9 / self.rate_hz)
-
-
-class MocapEmulator:
-    """Turns true positions into the raw mocap frames a real system would publish, with faults.
-
-    names: mocap body names, in the order of the positions given to `capture`. Times are clock ns.
-    """
-
-    def __init__(self, names: Sequence[str], params: MocapParams | None = None, seed: int = 0) -> None:
-        self.names = tuple(names)
-        self.params = params or MocapParams()
-        self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x6D6F636170]))  # "mocap"
-        self._name_index = {name: i for i, name in enumerate(self.names)}
-        self._queue: collections.deque[tuple[int, bytes]] = collections.deque()
-        self._last_due_ns = 0
-        self.seq = 0
-        self._occlusions: list[tuple[int, int, int]] = []  # (body index, start ns, end ns)
-        self._bursts: list[tuple[int, int, float]] = []  # (start ns, end ns, percent)
-        self._extra_latency: tuple[float, int | None] = (0.0, None)  # (ms, until ns or None)
-        self._noise: tuple[float, int | None] | None = None  # (mm, until ns or None) replacing params
-        self.captured = 0
-        self.dropped = 0
-        self.occluded_samples = 0
-        self.published = 0
-        self.skipped = 0
-
-    # --- Faults ---
-
-    def occlude(self, name: str, start_ns: int, end_ns: int) -> None:
-        """Leave body `name` out of frames captured in [start_ns, end_ns). KeyError for an unknown name."""
-        if name not in self._name_index:
-            raise KeyError(f"no mocap body {name!r} (bodies: {', '.join(self.names)})")
-        self._occlusions.append((self._name_index[name], int(start_ns), int(end_ns)))
-
-    def dropout_burst(self, start_ns: int, end_ns: int, pct: float = 100.0) -> None:
-        """Drop `pct` percent of the frames captured in [start_ns, end_ns) (100: all of them)."""
-        self._bursts.append((int(start_ns), int(end_ns), float(pct)))
-
-    def set_extra_latency(self, ms: float, until_ns: int | None = None) -> None:
-        """Add `ms` to the publication delay of frames captured before until_ns (None: until changed)."""
-        self._extra_latency = (float(ms), until_ns)
-
-    def set_noise(self, mm: float, until_ns: int | None = None) -> None:
-        """Use noise sigma `mm` instead of the configured one for frames captured before until_ns."""
-        self._noise = (float(mm), until_ns)
-
-    def _expire(self, t_ns: int) -> None:
-        self._occlusions = [o for o in self._occlusions if o[2] > t_ns]
-        self._bursts = [b for b in self._bursts if b[1] > t_ns]
-        ms, until = self._extra_latency
-        if until is not None and t_ns >= until:
-            self._extra_latency = (0.0, None)
-        if self._noise is not None and self._noise[1] is not None and t_ns >= self._noise[1]:
-            self._noise = None
-
-    def latency_ms(self, t_ns: int) -> float:
-        """Publication delay [ms] of a frame captured at t_ns."""
-        ms, until = self._extra_latency
-        return self.params.latency_ms + (ms if until is None or t_ns < until else 0.0)
-
-    def noise_mm(self, t_ns: int) -> float:
-        if self._noise is not None and (self._noise[1] is None or t_ns < self._noise[1]):
-            return self._noise[0]
-        return self.params.noise_mm
-
-    def occluded(self, t_ns: int) -> set[str]:
-        """Names of the bodies occluded at t_ns."""
-        return {self.names[i] for i, a, b in self._occlusions if a <= t_ns < b}
-
-    # --- Frames ---
-
-    def capture(self, t_ns: int, positions_m: np.ndarray) -> RawMocapFrame | None:
-        """One capture at clock time t_ns of the true positions (M, 2) [m]; queues its frame for publication
-        after the latency and returns it, or returns None when the frame is dropped."""
-        t_ns = int(t_ns)
-        self._expire(t_ns)
-        seq = self.seq
-        self.seq += 1
-        self.captured += 1
-        # Random draws in a fixed order whatever the faults, so a seed gives the same noise with or without them.
-        u = self._rng.random()
-        noise = self._rng.standard_normal((len(self.names), 2))
-        pct = max([self.params.dropout_pct] + [b[2] for b in self._bursts if b[0] <= t_ns < b[1]])
-        if u * 100.0 < pct:
-            self.dropped += 1
-            return None
-        pos = np.asarray(positions_m, dtype=np.float64) + noise * (self.noise_mm(t_ns) * 1e-3)
-        hidden = {i for i, a, b in self._occlusions if a <= t_ns < b}
-        self.occluded_samples += len(hidden)
-        xy = pos.tolist()
-        bodies = tuple(RawBody(name, tuple(xy[i])) for i, name in enumerate(self.names) if i not in hidden)
-        frame = RawMocapFrame(seq, t_ns, bodies)
-        due = max(t_ns + round(self.latency_ms(t_ns) * 1e6), self._last_due_ns)  # keep the order
-        self._last_due_ns = due
-        self._queue.append((due, protocol.encode(frame)))
-        return frame
-
-    def skip(self, n: int) -> None:
-        """Count n captures that never happened (the plant fell behind): their seq numbers are skipped, as
-        frames a real system lost."""
-        self.seq += int(n)
-        self.skipped += int(n)
-
-    def next_due_ns(self) -> int | None:
-        """When the oldest queued frame is due [clock ns], None when none is queued."""
-        return self._queue[0][0] if self._queue else None
-
-    def pop_due(self, now_ns: int) -> list[bytes]:
-        """The encoded frames due for publication at now_ns, oldest first."""
-        out = []
-        q = self._queue
-        while q and q[0][0] <= now_ns:
-            out.append(q.popleft()[1])
-        self.published += len(out)
-        return out
-
-    def stats(self) -> dict[str, int]:
-        return {
-            "captured": self.captured,
-            "dropped": self.dropped,
-            "published": self.published,
-            "queued": len(self._queue),
-            "occluded_samples": self.occluded_samples,
-            "skipped": self.skipped,
-        }
-
-
-# --- Bench --------------------------------------------------------------------------------------------------
-
-
-def _bench_scene(n_robots: int, spacing_m: float = 0.3) -> tuple[Scene, dict[str, tuple[float, float]]]:
-    """N robots on a square grid (spacing 0.3 m) in an arena sized for them; 2 targets and 2 obstacles at
-    centres of grid cells (0.21 m from every robot), or outside the grid when it has too few cells."""
-    side = math.ceil(math.sqrt(n_robots))
-    half = max(1.5, (side + 1) * spacing_m / 2.0 + 0.2)
-    origin = -(side - 1) * spacing_m / 2.0
-    robots = tuple(RobotSpec(f"r{i + 1}", f"r{i + 1}") for i in range(n_robots))
-    positions = {
-        r.id: (origin + (i % side) * spacing_m, origin + (i // side) * spacing_m)
-        for i, r in enumerate(robots)
-    }
-    cells = [
-        (origin + (i + 0.5) * spacing_m, origin + (j + 0.5) * spacing_m)
-        for j in range(side - 1)
-        for i in range(side - 1)
-    ]
-    if len(cells) >= 4:
-        spots = [cells[0], cells[len(cells) // 3], cells[2 * len(cells) // 3], cells[-1]]
-    else:
-        edge = -origin + spacing_m
-        spots = [(edge, edge), (-edge, edge), (edge, -edge), (-edge, -edge)]
-    targets = (TargetSpec("t1", "t1"), TargetSpec("t2", "t2"))
-    positions["t1"], positions["t2"] = spots[0], spots[3]
-    obstacles = (ObstacleSpec("o1", spots[1]), ObstacleSpec("o2", spots[2]))
-    scene = Scene(robots, targets, obstacles, (-half, half), (-half, half), 0.4)
-    return scene, positions
-
-
-def run_plant_bench(
-    robot_counts: Sequence[int] = (10, 25, 50, 100, 200),
-    sim_seconds: float = 1.0,
-    rate_hz: float = 100.0,
-    params: PlantParams | None = None,
-    seed: int = 0,
-) -> dict[str, Any]:
-    """Wall time of one mocap period of the plant (substeps, separations, frame capture with noise, encode).
-
-    Per robot count: robots on a grid in an arena sized for them, each given a new random velocity setpoint
-    (0.3 m/s, any direction) at 10 Hz as agents would, so they also collide; 2 fleeing targets, 2 obstacles.
-    After 0.2 s of warm-up, sim_seconds of periods are timed in this process (one core). Returns
-    {"rows": [{"robots", "period_ms" (mean), "period_p99_ms", "realtime_factor" (period / mean cost)}],
-     "max_robots_at_100hz": the largest count whose mean cost is below the period (0 if none),
-     "rate_hz", "substep_hz"}.
-    """
-    params = params or PlantParams()
-    period_s = 1.0 / rate_hz
-    rows = []
-    for n in robot_counts:
-        scene, positions = _bench_scene(int(n))
-        plant = Plant(scene, params, seed=seed, positions=positions)
-        mocap = MocapEmulator(scene.body_names, MocapParams(rate_hz=rate_hz, noise_mm=1.0), seed=seed)
-        rng = np.random.default_rng(seed)
-        cmd_every = max(1, round(0.1 / period_s))
-        warm = round(0.2 / period_s)
-        total = warm + max(1, round(sim_seconds / period_s))
-        costs = []
-        for k in range(total):
-            t0 = time.perf_counter()
-            if k % cmd_every == 0:
-                angle = rng.uniform(0.0, 2.0 * math.pi, n)
-                v = 0.3 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
-                for i, rid in enumerate(plant.robot_ids):
-                    plant.set_command(rid, v[i])
-            plant.advance_to((k + 1) * period_s)
-            t_ns = round((k + 1) * period_s * 1e9)
-            pos, _ = plant.state()
-            mocap.capture(t_ns, pos)
-            mocap.pop_due(t_ns)
-            if k >= warm:
-                costs.append(time.perf_counter() - t0)
-        mean_ms = float(np.mean(costs)) * 1e3
-        rows.append(
-            {
-                "robots": int(n),
-                "period_ms": mean_ms,
-                "period_p99_ms": float(np.percentile(costs, 99)) * 1e3,
-                "realtime_factor": period_s * 1e3 / mean_ms,
-            }
-        )
-    ok = [r["robots"] for r in rows if r["period_ms"] < period_s * 1e3]
-    return {
-        "rows": rows,
-        "max_robots_at_100hz": max(ok, default=0),
-        "rate_hz": rate_hz,
-        "substep_hz": params.substep_hz,
-    }

@@ -42,16 +42,9 @@ from onboard.config import FleetConfig, MissionConfig, check_compatible, load_fl
 from onboard.errors import ConfigError, ProtocolError
 from onboard.targets import parse_targets
 from onboard.zsession import ZenohSession, load_config
-from sim.plant import (
-    MocapEmulator,
-    MocapParams,
-    Plant,
-    PlantControl,
-    PlantParams,
-    Scene,
-    decode_control,
-    encode_truth,
-)
+from sim.mocap import MocapEmulator, MocapParams
+from sim.plant import Plant, PlantControl, decode_control, encode_truth
+from sim.scene import PlantParams, Scene
 
 ALIVE_ROLE = "plant"
 TARGET_MODES = ("mission", "always", "static")

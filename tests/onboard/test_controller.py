@@ -196,7 +196,8 @@ def agent_of(robot_id: str, clock: ManualClock, monkeypatch) -> Agent:
 
 def test_the_agent_and_lockstep_send_the_same_commands_on_the_same_frames(configs, model, monkeypatch):
     from sim.lockstep import LockstepAgents, plant_frame
-    from sim.plant import Plant, Scene
+    from sim.plant import Plant
+    from sim.scene import Scene
 
     fleet, mission = configs
     robots = [r for r in fleet.robots if r.enabled]

@@ -14,24 +14,18 @@ from onboard import protocol
 from onboard.config import load_fleet, load_mission
 from onboard.errors import ConfigError
 from onboard.protocol import WireError
+from sim.bench_plant import run_plant_bench
+from sim.mocap import MocapEmulator, MocapParams
 from sim.plant import (
     CONTACT_KINDS,
-    MocapEmulator,
-    MocapParams,
-    ObstacleSpec,
     Plant,
     PlantControl,
-    PlantParams,
-    RobotSpec,
-    Scene,
-    TargetSpec,
     decode_control,
     decode_truth,
     encode_control,
     encode_truth,
-    run_plant_bench,
-    spawn_layout,
 )
+from sim.scene import ObstacleSpec, PlantParams, RobotSpec, Scene, TargetSpec, spawn_layout
 
 R = 0.05
 
