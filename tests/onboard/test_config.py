@@ -398,13 +398,15 @@ def test_a_target_cannot_share_a_robots_mocap_body(tmp_path):
 
 
 def test_config_module_imports_only_stdlib_and_yaml():
-    tree = ast.parse((ROOT / "onboard" / "config.py").read_text(encoding="utf-8"))
     imported = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            imported.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            imported.add(node.module or "")
+    for name in ("config.py", "config_schema.py"):  # the loader and its validation engine
+        tree = ast.parse((ROOT / "onboard" / name).read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                imported.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                imported.add(node.module or "")
+    imported.discard("onboard.config_schema")
     outside = {m for m in imported if m.split(".")[0] not in sys.stdlib_module_names}
     assert outside == {
         "yaml",
