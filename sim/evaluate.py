@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from onboard.spec import B_MIN, VISUAL_RADIUS_M
 from onboard.targets import DEFAULT_TARGETS, TargetDynamics, parse_targets
 from sim.world import WorldState
 
@@ -30,6 +31,34 @@ class EvalResult:
     mer: float  # mean episode reward, paper reward eqs. (4)-(6), see VecEnv for the per-robot convention
     mel: float  # mean length [steps] of successful episodes (NaN when none succeeded)
     collision_rate: float  # fraction of episodes with any robot contact
+    # failed episodes by their last state (`failure_kind`); counts over `episodes`
+    failures: dict[str, int] = field(default_factory=dict)
+
+
+# What a failed episode's last state shows (`failure_kind`), in the order the table lists them.
+FAILURE_KINDS = {
+    "short_unseen": "a target with fewer than B robots nearest it, out of sight of every robot of the "
+    "fuller groups",
+    "short_seen": "a target with fewer than B robots nearest it, in sight of a robot of a fuller group",
+    "groups_formed": "every target with B or more robots nearest it: a ring not yet within the success test",
+}
+
+
+def failure_kind(robot_pos: np.ndarray, target_pos: np.ndarray, b_min: int = B_MIN) -> str:
+    """Why an episode that timed out failed, read from its last state: robot_pos (N, 2), target_pos (K, 2) [m].
+
+    Robots are grouped by their nearest target. A target with fewer than b_min of them is short; the robots
+    of the groups above b_min could fill it, but a robot sees only what lies within D^o (VISUAL_RADIUS_M), so
+    when no robot of those groups sees the short target, no partial-view policy can tell it is missing."""
+    d = np.linalg.norm(robot_pos[:, None, :] - target_pos[None, :, :], axis=-1)  # (N, K)
+    nearest = d.argmin(axis=1)
+    size = np.bincount(nearest, minlength=target_pos.shape[0])
+    short = np.flatnonzero(size < b_min)
+    if short.size == 0:
+        return "groups_formed"
+    surplus = np.isin(nearest, np.flatnonzero(size > b_min))
+    seen = (d[np.ix_(surplus, short)] <= VISUAL_RADIUS_M).any()
+    return "short_seen" if seen else "short_unseen"
 
 
 def make_policy(
@@ -45,7 +74,7 @@ def make_policy(
 
     sample: ONNX actors sample their actions from the policy (seeded by `seed`) instead of taking the argmax.
     expert_robot_horizon_s: the expert's ORCA horizon between robots (0: default), as a DAgger stage's
-    `expert_robot_horizon_s` sets it (training.mappo). expert_slot_radius: the expert's ring radius [m]
+    `expert_robot_horizon_s` sets it (training.dagger). expert_slot_radius: the expert's ring radius [m]
     (training.config.DaggerConfig.expert_slot_radius).
     """
     if spec == "nodrl":
@@ -130,6 +159,7 @@ def evaluate(
     from sim.vecenv import VecEnv
 
     succ, succ_s, coll, rets, lens = [], [], [], [], []
+    failures: dict[str, int] = {}
     for seed in range(seeds):
         policy, reset = make_policy(
             policy_spec, n_robots, n_targets, seed, sample, expert_robot_horizon_s, expert_slot_radius
@@ -150,10 +180,18 @@ def evaluate(
         obs = env.reset()
         finished = np.zeros(episodes, bool)
         while not finished.all():
-            actions = policy(obs, env.world)
+            world = env.world
+            # the state before the step that times an episode out: what `failure_kind` reads if it fails
+            last = np.flatnonzero((world.t == env.t_max - 1) & ~finished)
+            last_state = {int(e): (world.robot_pos[e].copy(), world.target_pos[e].copy()) for e in last}
+            actions = policy(obs, world)
             obs, _, done, info = env.step(actions)
             ep = info["episode"]
             first = ~finished[ep["env"]]  # ended episodes whose slot has not contributed yet
+            for e, ok in zip(ep["env"][first], ep["success_paper"][first], strict=True):
+                if not ok and int(e) in last_state:
+                    kind = failure_kind(*last_state[int(e)])
+                    failures[kind] = failures.get(kind, 0) + 1
             if first.any():
                 succ.extend(ep["success_paper"][first])
                 succ_s.extend(ep["success_strict"][first])
@@ -180,6 +218,7 @@ def evaluate(
         mer=float(np.mean(rets)),
         mel=float(lens_a[succ_a].mean()) if succ_a.any() else math.nan,
         collision_rate=float(np.mean(coll)),
+        failures={k: failures[k] for k in FAILURE_KINDS if k in failures},
     )
 
 
@@ -193,6 +232,14 @@ def format_table(results: list[EvalResult]) -> str:
             f"{r.target_speed:6.2f} {r.episodes:8d} {100 * r.success_rate:9.1f} {100 * r.success_rate_strict:10.1f}"
             f" {r.mer:8.2f} {r.mel:7.2f} {100 * r.collision_rate:6.1f}"
         )
+    if any(r.failures for r in results):
+        lines += ["", "failed episodes by their last state (sim.evaluate.failure_kind):"]
+        lines.append(f"{'speed':>6} {'short, unseen':>14} {'short, seen':>12} {'groups formed':>14}")
+        for r in results:
+            n = [r.failures.get(k, 0) for k in FAILURE_KINDS]
+            lines.append(f"{r.target_speed:6.2f} {n[0]:14d} {n[1]:12d} {n[2]:14d}")
+        lines.append(f"short: a target with fewer than {B_MIN} robots nearest it; unseen: no robot of the fuller")
+        lines.append(f"groups within {VISUAL_RADIUS_M} m of it; groups formed: a ring not yet within the success test")
     return "\n".join(lines)
 
 
