@@ -1,4 +1,4 @@
-# The imitation-only model deploy/models/meca_rg_dagger.onnx (the warm start of the fleet model), also the
+# The imitation-only model training/models/meca_rg_dagger/model.onnx (the warm start of the fleet models), also the
 # first four stages of meca_rg.yaml, which ships. DAgger of the centralized expert (sim.baseline.NodrlPolicy:
 # slots at 0.15 m, target feed-forward, dithering) into the paper's actor (rg, width 128), the target-movement
 # model fitted on the same data (`dagger.train_movement`), through the speed curriculum 0.0 -> 0.4 -> 0.8 with
@@ -6,7 +6,7 @@
 # 2 on the expert's ORCA horizon between robots is 0.1 s (`expert_robot_horizon_s`; `meca eval --policy expert
 # --expert-robot-horizon-s 0.1`: 99.4 / 99.7 / 76.2 / 3.4 against 99.3 / 98.4 / 46.5 / 1.6 with the default
 # 0.2 s): robots pack closer round a fleeing target. No stage at 1.2: the expert passes ~3% there.
-# How it ran: as two runs on this 2-core machine, `meca train --config deploy/train/meca_rg_imit.yaml` (stages
+# How it ran: as two runs on 2 CPU cores, `meca train --config training/models/meca_rg_imit/recipe.yaml` (stages
 # 0-1, 22.3 min), then this file on a copy of that run (`meca train --config deploy/train/meca_rg_dagger.yaml
 # --run-dir runs/meca_rg_imit2 --resume --restage`: stages 2-3, 15.3 min). A fresh run of this file runs the
 # four stages in one go; it differs from the two-run history only in keeping the DAgger data set across stage

@@ -9,7 +9,7 @@ seed: 2
 targets: calibrated
 paper_pairs: neighbour
 success_criterion: strict
-init_actor: deploy/models/meca_rg_dagger_final.pt
+init_actor: training/models/meca_rg_dagger/final.pt
 arch: rg
 hidden: 128
 n_envs: 128

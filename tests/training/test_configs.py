@@ -10,11 +10,16 @@ import pytest
 from onboard.targets import parse_targets
 from training.config import config_from_dict, load_train_config
 
-DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
-CONFIGS = sorted((DEPLOY / "train").glob("*.yaml"))
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
+RECORDS = REPO / "training" / "models"  # what trained each model, fleet or experiment
+CONFIGS = sorted(
+    [*(DEPLOY / "train").glob("*.yaml"), *RECORDS.glob("*/recipe.yaml"), *RECORDS.glob("archive/*.yaml")]
+)
+RECIPES = {"meca_rg": DEPLOY / "train" / "meca_rg.yaml", "meca_rg_mpe": RECORDS / "meca_rg_mpe" / "recipe.yaml"}
 
 
-@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: str(p.relative_to(REPO)))
 def test_every_shipped_training_config_loads(path: Path):
     cfg = load_train_config(path)
     assert cfg.stages and cfg.hidden > 0
@@ -22,10 +27,11 @@ def test_every_shipped_training_config_loads(path: Path):
 
 @pytest.mark.parametrize("name", ["meca_rg", "meca_rg_mpe"])
 def test_the_fleet_models_were_trained_by_their_yaml(name):
-    # deploy/models/<name>_train_config.json is the config stored in the model's checkpoint (switches added
-    # since then read as what that run had, as a resumed run reads them: training.config).
-    ran = config_from_dict(json.loads((DEPLOY / "models" / f"{name}_train_config.json").read_text()))
-    assert load_train_config(DEPLOY / "train" / f"{name}.yaml") == ran
+    # training/models/<name>/train_config.json is the config stored in the model's checkpoint (switches added
+    # since then read as what that run had, as a resumed run reads them: training.config), with init_actor
+    # naming the warm start where it lies now (training/models/README.md).
+    ran = config_from_dict(json.loads((RECORDS / name / "train_config.json").read_text()))
+    assert load_train_config(RECIPES[name]) == ran
 
 
 def test_the_fleet_model_is_trained_on_the_calibrated_targets_and_every_table_ii_team():
@@ -36,6 +42,29 @@ def test_the_fleet_model_is_trained_on_the_calibrated_targets_and_every_table_ii
 
 
 def test_the_ring_model_was_trained_by_meca_rg_ring_yaml():
-    ran = config_from_dict(json.loads((DEPLOY / "models" / "meca_rg_ring_train_config.json").read_text()))
+    ran = config_from_dict(json.loads((RECORDS / "meca_rg_ring" / "train_config.json").read_text()))
     assert load_train_config(DEPLOY / "train" / "meca_rg_ring.yaml") == ran
     assert ran.success_criterion == "strict" and ran.dagger.expert_slot_radius == 0.2
+
+
+def test_a_warm_start_that_a_recipe_names_exists():
+    for path in CONFIGS:
+        init = load_train_config(path).init_actor
+        assert not init or (REPO / init).is_file(), f"{path.name}: init_actor {init} is missing"
+
+
+def test_deploy_models_holds_only_the_models_the_manifest_lists():
+    from onboard.model import load_manifest
+
+    listed = {e["file"] for e in load_manifest(DEPLOY / "models" / "manifest.yaml")}
+    on_disk = {p.name for p in (DEPLOY / "models").iterdir()} - {"manifest.yaml"}
+    assert on_disk == listed
+
+
+def test_the_research_manifest_lists_every_research_model_by_its_sha256():
+    from onboard.model import file_sha256, load_manifest
+
+    entries = load_manifest(RECORDS / "research-manifest.yaml")
+    assert {e["file"] for e in entries} == {str(p.relative_to(RECORDS)) for p in RECORDS.glob("*/model.onnx")}
+    for e in entries:
+        assert file_sha256(RECORDS / e["file"]) == e["sha256"], e["name"]

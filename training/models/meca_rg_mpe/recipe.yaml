@@ -5,7 +5,7 @@
 # on every rollout state (`bc_coef`, as in DAPG). Plain PPO from an imitated actor lowered success here (README);
 # anchored it keeps the low speeds and improves them a little. Stage 4: 30 updates, bc_coef 0.5 (8 critic-only
 # first: imitation leaves the critic untrained); stage 5: 100 updates, bc_coef 0.2.
-# How it ran on this 2-core machine: meca_rg_dagger.yaml's two runs (37.6 min), then this file on a copy of
+# How it ran, on 2 CPU cores: meca_rg_dagger.yaml's two runs (37.6 min), then this file on a copy of
 # that run, twice (`meca train --config deploy/train/meca_rg.yaml --run-dir runs/meca_rg_bc --resume --restage`;
 # stage 4 in 4.2 min, then stage 5, added to the file after stage 4 had run, in 14.2 min): 56.0 min and
 # 7,142,400 agent-samples in all. A fresh run of this file runs the six stages in one go (keeping the DAgger
