@@ -1,6 +1,6 @@
 """Mocap bridge: raw mocap (positions by rigid-body name) -> the fleet's MocapFrames, with velocities.
 
-Data path (DESIGN section 1): a `MocapSource` yields `RawMocapFrame`s; `MocapBridge.process` maps body names to
+Data path (docs/architecture.md): a `MocapSource` yields `RawMocapFrame`s; `MocapBridge.process` maps body names to
 fleet ids, filters each body's track and returns the `MocapFrame` that `run_bridge` publishes on
 `keys.mocap(fleet)`, one per source frame (the source sets the rate, 100 Hz by default).
 

@@ -1,4 +1,4 @@
-"""The clock every process reads time and sleeps through (DESIGN section 4), real or scaled.
+"""The clock every process reads time and sleeps through, real or scaled.
 
 A scaled clock runs `scale` times faster than the wall clock from a shared epoch, so the plant, the ground
 station and the agents of one HIL run agree on mission time while running faster than real time. Every process

@@ -1,4 +1,4 @@
-"""Zenoh key expressions of a MECA fleet, built here and nowhere else (DESIGN section 3).
+"""Zenoh key expressions of a MECA fleet, built here and nowhere else.
 
 Layout, for fleet `<fleet>`:
 

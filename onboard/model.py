@@ -1,6 +1,6 @@
 """The exported policy as the robots run it: an onnxruntime session behind file, manifest and metadata checks.
 
-The ONNX contract (written by `training/export.py`, DESIGN section 3):
+The ONNX contract (written by `training/export.py`):
 - inputs, named `spec.OBS_KEYS`, float32, batch first: ego (M,4), robots (M,R,4), robots_mask (M,R),
   targets (M,K,4), targets_mask (M,K), obstacles (M,L,2), obstacles_mask (M,L); M, R, K, L are dynamic;
 - outputs: `logits` (M,5) action values, `predicted_targets` (M,K,2) the target movement model's prediction of

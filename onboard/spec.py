@@ -1,4 +1,4 @@
-"""Constants and layouts shared by the trainer, the simulator and the robots (DESIGN sections 3 and 5).
+"""Constants and layouts shared by the trainer, the simulator and the robots.
 
 Everything here is a contract: the observation layout and the action table are stamped into every exported
 ONNX model, and the agent refuses a model whose stamp differs from `OBS_LAYOUT_VERSION` below.
@@ -38,7 +38,7 @@ K1 = 15.0  # k1 of eq. (6)
 B_MIN = 3  # minimum group size B
 T_MAX_STEPS = 50  # episode length limit
 
-# --- Actions (MPE discrete convention, DESIGN section 3) ------------------------------------------------------
+# --- Actions (MPE discrete convention) ------------------------------------------------------------------------
 N_ACTIONS = 5
 # Unit acceleration direction of each discrete action: 0 no-op, 1 +x, 2 -x, 3 +y, 4 -y.
 ACTION_DIRECTIONS = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
@@ -77,7 +77,7 @@ def _velocity_setpoint_one(vx: float, vy: float, action: int) -> np.ndarray:
     return np.array((nx, ny))
 
 
-# --- Observation layout (DESIGN section 3) --------------------------------------------------------------------
+# --- Observation layout ---------------------------------------------------------------------------------------
 # Version 1. Per robot i, all float32, world frame, SI units:
 #   ego        (4,)      [p_x, p_y, v_x, v_y] of robot i (absolute, as the paper's s_i^s = [p_i, v_i])
 #   robots     (R, 4)    other robots: [p_j - p_i, v_j - v_i]

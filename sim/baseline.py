@@ -80,8 +80,8 @@ class NodrlPolicy:
     - `shrink_large_groups`: see `ring_radius`.
     Measured (tests/sim/test_baseline.py integrator, static targets, N=6 K=2 L=2, 400 episodes, paper
     criterion): slot_radius 0.15: 93.8% success, contacts in 6% of episodes; 0.2: 89%; with dither=True and
-    safety_margin_m=0.04: 99.8% (0.15) and 99.5% (0.2), contacts 4-5%. DESIGN section 5 notes that slots at
-    0.15 pass the paper test more often than at rho = 0.2: discrete accelerations overshoot rho + D_thred.
+    safety_margin_m=0.04: 99.8% (0.15) and 99.5% (0.2), contacts 4-5%. Slots at 0.15 pass the paper
+    test more often than at rho = 0.2: discrete accelerations overshoot rho + D_thred.
     Per-episode memory (ring phases, dither error) is dropped by `reset(mask)`.
     """
 

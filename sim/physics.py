@@ -1,6 +1,6 @@
 """Batched MPE particle physics (openai/multiagent-particle-envs `multiagent/core.py`) in float64, no loops.
 
-One step, for every entity e of every episode of the batch (paper IV-A, DESIGN section 5):
+One step, for every entity e of every episode of the batch (paper IV-A):
 
     F_e = u_e + sum_{c != e} f_contact(e, c)           u_e: action force (0 for landmarks)
     f_contact(e, c) = contact_force * (p_e - p_c) / |p_e - p_c| * penetration(e, c)

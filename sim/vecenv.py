@@ -1,6 +1,6 @@
 """The vectorized MECA training env: B episodes of MPE physics, fleeing targets, paper reward, auto-reset.
 
-One `step` (paper IV-A, DESIGN section 5), for every episode at once:
+One `step` (paper IV-A), for every episode at once:
  1. forces: each robot's discrete action (MPE, sensitivity 5.0); each target's escape direction times its
     preset's force (onboard.targets), the direction computed from the state before the step (as MPE's
     scripted agents), zero while no robot is within the preset's sensing radius;

@@ -22,6 +22,21 @@ if TYPE_CHECKING:
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+# Fixtures that run real HIL missions (`meca hil`): a test that requests one is a `hil` test.
+HIL_FIXTURES = frozenset({"hil_flights"})
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark the tests of HIL_FIXTURES `hil`, and every `hil` test `slow` too (pyproject.toml registers both),
+    so that `-m "not slow"` leaves every HIL run out."""
+    for item in items:
+        uses_hil = HIL_FIXTURES.intersection(getattr(item, "fixturenames", ()))
+        if uses_hil and not item.get_closest_marker("hil"):
+            item.add_marker(pytest.mark.hil)
+        if item.get_closest_marker("hil") and not item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.slow)
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago (the OS picks it; a race is possible but rare)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

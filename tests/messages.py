@@ -1,13 +1,19 @@
 """Wire messages for tests, every field given: those a test does not care about at neutral values.
 
 The declarations (onboard/messages.py) have no defaults, since every field is required on the wire; tests that
-need one heartbeat or one mission state build it here instead of writing the neutral fields out each time."""
+need one heartbeat, one mission state or one mocap frame build it here instead of writing the neutral fields
+out each time."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
-from onboard.protocol import MissionState, RobotStatus
+from onboard.protocol import MissionState, MocapBody, MocapFrame, RobotStatus
+
+Point = tuple[float, float]
+STILL: Point = (0.0, 0.0)
 
 
 def robot_status(seq: int, t_ns: int, robot_id: str, state: str, **fields: Any) -> RobotStatus:
@@ -38,3 +44,36 @@ def mission_state(
         reason="",
     )
     return MissionState(seq, t_ns, mission_id, state, criterion, time_limit_s, **{**neutral, **fields})
+
+
+@dataclass(frozen=True)
+class At:
+    """One body of `mocap_frame` whose velocity or validity is not its kind's default."""
+
+    p: Point  # position [m]
+    v: Point | None = STILL  # velocity [m/s]; None: the source has none
+    valid: bool = True
+
+
+def _bodies(kind: str, entries: Mapping[str, Point | At] | None, default_v: Point | None) -> list[MocapBody]:
+    out = []
+    for body_id, entry in (entries or {}).items():
+        at = entry if isinstance(entry, At) else At(entry, default_v)
+        out.append(MocapBody(body_id, kind, at.p, at.v, valid=at.valid))
+    return out
+
+
+def mocap_frame(
+    seq: int,
+    t_ns: int,
+    robots: Mapping[str, Point | At] | None = None,
+    targets: Mapping[str, Point | At] | None = None,
+    obstacles: Mapping[str, Point | At] | None = None,
+) -> MocapFrame:
+    """A MocapFrame of the robots, then the targets, then the obstacles, each {id: position or At} in order.
+
+    A body given by its position alone is valid; robots and targets then stand still (velocity (0, 0)),
+    obstacles have no velocity (None)."""
+    bodies = _bodies("robot", robots, STILL) + _bodies("target", targets, STILL)
+    bodies += _bodies("obstacle", obstacles, None)
+    return MocapFrame(seq, t_ns, tuple(bodies))

@@ -1,4 +1,4 @@
-"""The dependency direction of DESIGN section 2: onboard <- sim <- training, ground on onboard and sim.task.
+"""The dependency direction of the packages: onboard <- sim <- training, ground on onboard and sim.task.
 
 Two kinds of checks: every module imports in a fresh interpreter where the packages it must not need are
 absent (a meta-path finder makes them raise ModuleNotFoundError), and a scan of every import statement, also

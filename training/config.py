@@ -61,7 +61,7 @@ class StageConfig:
 class DaggerConfig:
     """Warm start by imitation of the centralized expert (DAgger, Ross et al. 2011)."""
 
-    expert_slot_radius: float = 0.15  # expert's ring radius [m] (DESIGN 5: 0.15 passes more often)
+    expert_slot_radius: float = 0.15  # expert's ring radius [m] (0.15 passes the paper test more often)
     expert_dither: bool = True  # error-diffusion rounding of the expert's ORCA velocity (sim.baseline)
     expert_safety_margin: float = 0.04  # ORCA safety margin of the expert [m]
     steps_per_iter: int = 50  # env steps collected per DAgger iteration
@@ -73,8 +73,8 @@ class DaggerConfig:
     lr: float = 1e-3
     # Also fit the target-movement model (its own optimizer, supervised MSE) on each iteration's
     # (o_i(t), p_k(t+1)) pairs. Off, the policy imitates on the untrained model's predictions, and PPO's
-    # first movement updates then change its inputs under it (session 2: a width-64 run fell from 52% to 0%
-    # rollout success during the critic-only warm-up). Off by default so meca_rg.yaml retrains as shipped.
+    # first movement updates then change its inputs under it (rollout success can collapse during the
+    # critic-only warm-up; docs/results.md). Off by default so meca_rg.yaml retrains as shipped.
     train_movement: bool = False
 
 
@@ -98,7 +98,7 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """MAPPO for MECA-DRL-RG (paper III-D) with the levers issue 4 allows, each a named switch."""
+    """MAPPO for MECA-DRL-RG (paper III-D) with its optional levers, each a named switch."""
 
     seed: int = 1
     n_robots: int = 6

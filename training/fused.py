@@ -1,8 +1,8 @@
 """The inference graph of the MECA-DRL-RG actor with fewer, larger ONNX ops: the same function, rearranged.
 
 `meca export --graph fused` (the default for arch "rg") exports this instead of `Actor.outputs_flat`. The robot
-runs one observation per 0.1 s tick, where onnxruntime's cost is mostly per node, not per multiply (issue 5:
-a width-64 actor with a quarter of the weights ran as slowly as width 128). What changes, each exact algebra
+runs one observation per 0.1 s tick, where onnxruntime's cost is mostly per node, not per multiply (a width-64
+actor, a quarter of the weights, is no faster than width 128: docs/results.md). What changes, each exact algebra
 (float rounding aside, checked against the Actor to 1e-5 in tests/training/test_fused.py):
 
 - GAT (eq. 2) projects every key with W before the weighted sum; here the sum runs first and W once per query:

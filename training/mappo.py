@@ -1,7 +1,7 @@
 """MAPPO trainer for MECA-DRL-RG (paper III-D), in the CleanRL spirit: one loop that reads like the algorithm.
 
 Phases per curriculum stage (paper IV-C: target max speed 0.0 -> 0.4 -> 0.8 -> 1.2 by model reload):
-  1. optional DAgger warm start from the centralized expert (issue 4 lever: imitation beats PPO from scratch here),
+  1. optional DAgger warm start from the centralized expert (imitation beats PPO from scratch on this task),
   2. PPO updates: rollout -> GAE -> clipped policy loss + value loss, the centralized critic reading the
      environmental embeddings of all robots plus the robot's one-hot id,
   3. the target-movement model trained by supervised MSE on stored (o_i(t), p_k(t+1)) with its own optimizer.
@@ -278,7 +278,7 @@ class Trainer(PPOMixin, DaggerMixin):
             w.writerow({k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in row.items()})
 
     def run(self, max_updates: int | None = None, progress=None, time_budget_s: float | None = None) -> None:
-        """Run (or continue) the curriculum. `max_updates` and `time_budget_s` stop early (tests, sessions)."""
+        """Run (or continue) the curriculum. `max_updates` and `time_budget_s` stop early (tests, runs in parts)."""
         c, s = self.cfg, self.state
         t_start = time.perf_counter()
         wall0 = s.wall_s

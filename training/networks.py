@@ -6,7 +6,7 @@ every softmax over entities runs over the visible ones only, so masked slot cont
 the order of the entities of one type does not matter, and a model trained with one padding runs with any
 larger padding.
 
-Choices the paper leaves open (all written down here, and in the report of issue 4):
+Choices the paper leaves open (all written down here):
 - Encoders f1..f6, the trajectory net and the attention nets F1, F2 use ReLU after every hidden FC layer;
   f1..f6 are one FC layer each. Every FC layer outputs `hidden` (128 in IV-B) except the movement FC (2) and
   the heads.

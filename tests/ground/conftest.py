@@ -1,13 +1,16 @@
-"""Session fixtures of the ground tests: flight logs recorded once by real HIL missions (`meca hil`)."""
+"""Fixtures of the ground tests: a zenoh hub per test, and flight logs recorded once by real HIL missions
+(`meca hil`)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from tests.conftest import REPO_ROOT, run_hil
+from tests.ground.helpers import Hub
 
 MODEL = REPO_ROOT / "deploy" / "models" / "meca_rg.onnx"
 HIL_MISSIONS = 3
@@ -61,3 +64,11 @@ def hil_flights(tmp_path_factory) -> HilFlights:
     )
     assert len(summary["per_mission"]) == HIL_MISSIONS and all(m["mcap"] for m in summary["per_mission"])
     return HilFlights(summary, mission, folder)
+
+
+@pytest.fixture
+def hub() -> Iterator[Hub]:
+    """A zenoh router on a free 127.0.0.1 port (`helpers.Hub`) for one test, closed at teardown."""
+    h = Hub()
+    yield h
+    h.close()

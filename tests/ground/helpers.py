@@ -1,6 +1,6 @@
 """Shared pieces of the ground tests: fleet/mission files on loopback, a zenoh hub, a fake agent, a manual clock.
 
-The fake agent is a real zenoh participant that follows the agent protocol (issue 5): liveliness token
+The fake agent is a real zenoh participant that follows the agent protocol (onboard.agent): liveliness token
 meca/<fleet>/alive/robot/<id>, signed mission commands checked with MissionVerifier, RobotStatus at 10 Hz,
 state IDLE -> RUNNING on start, STOPPED on stop, ESTOP (latched) on an authentic estop. It runs in a thread
 of the test process (`FakeAgent`) or as its own process (`python -m tests.ground.helpers agent ...`), so a

@@ -12,8 +12,9 @@ import jsonschema
 import pytest
 
 from ground import foxglove
-from onboard.protocol import MocapBody, MocapFrame
+from onboard.protocol import MocapFrame
 from tests.conftest import REPO_ROOT
+from tests.messages import At, mocap_frame
 
 UPSTREAM_DIR = REPO_ROOT.parent / "shared" / "foxglove-schemas"
 needs_upstream = pytest.mark.skipif(
@@ -36,19 +37,14 @@ def validator(schema: dict[str, Any]) -> jsonschema.protocols.Validator:
 
 
 def arena_frame(valid_r2: bool = True) -> MocapFrame:
-    return MocapFrame(
-        seq=7,
-        t_ns=T_NS,
-        bodies=(
-            MocapBody("r1", "robot", (0.25, -0.5), (0.1, 0.0), valid=True),
-            MocapBody("r2", "robot", (-1.0, 1.0), (0.0, -0.3), valid=valid_r2),
-            MocapBody("r3", "robot", (0.0, 0.3), None, valid=True),
-            MocapBody("r4", "robot", (0.4, 0.3), None, valid=True),
-            MocapBody("t1", "target", (0.0, 0.0), (0.05, 0.05), valid=True),
-            MocapBody("t2", "target", (1.0, 1.0), None, valid=True),
-            MocapBody("o1", "obstacle", (0.4, 0.4), None, valid=True),
-        ),
-    )
+    robots = {
+        "r1": At((0.25, -0.5), (0.1, 0.0)),
+        "r2": At((-1.0, 1.0), (0.0, -0.3), valid=valid_r2),
+        "r3": At((0.0, 0.3), None),
+        "r4": At((0.4, 0.3), None),
+    }
+    targets = {"t1": At((0.0, 0.0), (0.05, 0.05)), "t2": At((1.0, 1.0), None)}
+    return mocap_frame(7, T_NS, robots, targets, {"o1": (0.4, 0.4)})
 
 
 SCENES = {

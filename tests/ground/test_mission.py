@@ -13,17 +13,10 @@ import numpy as np
 from ground.mission import MissionControl, MissionParams, SuccessJudge, new_mission_id
 from onboard import protocol
 from onboard.config import load_mission
-from onboard.protocol import (
-    MissionCommand,
-    MissionSigner,
-    MissionState,
-    MissionVerifier,
-    MocapBody,
-    MocapFrame,
-)
+from onboard.protocol import MissionCommand, MissionSigner, MissionState, MissionVerifier, MocapFrame
 from sim import task
 from tests.ground.helpers import FLEET, ManualClock, write_files
-from tests.messages import mission_state
+from tests.messages import At, mission_state, mocap_frame
 
 KEY = b"m" * 32
 IDS = ("r1", "r2", "r3", "r4", "r5", "r6")
@@ -37,9 +30,8 @@ def ring(centre: tuple[float, float], n: int, radius: float) -> list[tuple[float
 
 
 def frame(seq: int, t_ns: int, robots: list[tuple[float, float]], valid: bool = True) -> MocapFrame:
-    bodies = [MocapBody(r, "robot", p, (0.0, 0.0), valid) for r, p in zip(IDS, robots, strict=True)]
-    bodies += [MocapBody(t, "target", p, (0.0, 0.0), valid=True) for t, p in TARGETS.items()]
-    return MocapFrame(seq, t_ns, tuple(bodies))
+    """IDS at `robots` (all valid or all not), the two TARGETS; everything stands still."""
+    return mocap_frame(seq, t_ns, {r: At(p, valid=valid) for r, p in zip(IDS, robots, strict=True)}, TARGETS)
 
 
 ENCIRCLED = ring(TARGETS["t1"], 3, 0.2) + ring(TARGETS["t2"], 3, 0.2)  # on rho, evenly: both criteria pass

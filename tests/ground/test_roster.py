@@ -17,7 +17,6 @@ from tests.conftest import wait_until
 from tests.ground.helpers import (
     FLEET,
     FakeAgent,
-    Hub,
     ManualClock,
     client_session,
     start_agent_process,
@@ -136,13 +135,6 @@ def test_status_without_a_token_still_counts_and_unknown_robots_are_ignored():
 # --- On zenoh -----------------------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def hub():
-    h = Hub()
-    yield h
-    h.close()
-
-
 def test_fleet_watch_sees_agents_declared_before_and_after_it_and_drops_spoofed_status(hub):
     key = b"k" * 32
     early = FakeAgent(hub.port, "r1", key)
@@ -189,6 +181,7 @@ def test_a_closed_agent_session_is_flagged_lost_within_500_ms(hub):
         watcher.close()
 
 
+@pytest.mark.slow
 def test_a_killed_agent_process_is_flagged_lost_within_500_ms(hub, tmp_path):
     from tests.ground.helpers import write_files
 

@@ -24,7 +24,7 @@ from onboard.config import load_fleet, load_mission
 from onboard.protocol import MissionState, RawBody, RawMocapFrame
 from onboard.zsession import ZenohSession, load_config
 from tests.conftest import REPO_ROOT, wait_until
-from tests.ground.helpers import FLEET, FakeAgent, Files, Hub, client_session, write_files
+from tests.ground.helpers import FLEET, FakeAgent, Files, client_session, write_files
 from tests.messages import mission_state
 
 IDS = ("r1", "r2", "r3", "r4", "r5", "r6")
@@ -115,13 +115,6 @@ class Plant:
     def close(self) -> None:
         self._quit.set()
         self._thread.join()
-
-
-@pytest.fixture
-def hub():
-    h = Hub()
-    yield h
-    h.close()
 
 
 @pytest.fixture
@@ -336,6 +329,7 @@ def test_the_station_with_the_live_view_draws_it(hub, tmp_path):
     assert "fleet gtest" in text and "mocap mock:" in text and "r6" in text, text
 
 
+@pytest.mark.slow
 def test_meca_ground_runs_as_a_process_and_sigterm_ends_it_cleanly(hub, tmp_path):
     files = write_files(tmp_path, hub.port)
     watch = StateWatch(hub.port)
@@ -372,6 +366,7 @@ def test_meca_ground_runs_as_a_process_and_sigterm_ends_it_cleanly(hub, tmp_path
     assert "mission - IDLE" in out and "mocap" in out, out
 
 
+@pytest.mark.slow
 def test_meca_ground_with_motioncapture_missing_says_how_to_install_it(hub, tmp_path):
     files = write_files(tmp_path, hub.port)
     code = (

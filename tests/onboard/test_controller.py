@@ -12,9 +12,10 @@ from onboard.agent import Agent, AgentOptions, FrameReader, VelocityEstimator
 from onboard.config import load_fleet, load_mission
 from onboard.controller import MIN_DT_S, Controller, Step
 from onboard.model import PolicyModel
-from onboard.protocol import MocapBody, MocapFrame
+from onboard.protocol import MocapFrame
 from onboard.safety import SafetyLayer, SafetyLimits
 from tests.conftest import REPO_ROOT
+from tests.messages import At, mocap_frame
 from tests.test_layering import import_with_blocked
 
 FLEET_FILE = REPO_ROOT / "deploy" / "fleet.yaml"
@@ -60,11 +61,9 @@ def model() -> PolicyModel:
 def frame_at(t_ns: int, ego_p=(0.0, 0.0), ego_v=(0.0, 0.0)) -> MocapFrame:
     """r1 at ego_p moving at ego_v, the other robots and both targets away from it, no obstacle bodies (the
     reader adds the mission's o1 at (0.4, 0.3) and o2 at (-0.5, -0.4))."""
-    bodies = [MocapBody("r1", "robot", ego_p, ego_v, True)]
-    bodies += [MocapBody(f"r{i}", "robot", (-1.0 + 0.3 * i, -1.2), (0.0, 0.0), True) for i in range(2, 7)]
-    bodies += [MocapBody("t1", "target", (0.0, 0.8), (0.1, 0.0), True)]
-    bodies += [MocapBody("t2", "target", (-0.8, 0.6), (0.0, 0.0), True)]
-    return MocapFrame(1, t_ns, tuple(bodies))
+    others = {f"r{i}": (-1.0 + 0.3 * i, -1.2) for i in range(2, 7)}
+    targets = {"t1": At((0.0, 0.8), (0.1, 0.0)), "t2": (-0.8, 0.6)}
+    return mocap_frame(1, t_ns, {"r1": At(ego_p, ego_v)} | others, targets)
 
 
 def view_of(configs, frame: MocapFrame):

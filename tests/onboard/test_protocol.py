@@ -25,6 +25,7 @@ from onboard.protocol import (
     SignedMission,
     WireError,
 )
+from tests.messages import At, mocap_frame
 
 KEY = bytes(range(32))
 FLEET = "lab1"
@@ -32,13 +33,15 @@ SHA = "ab" * 32
 T0 = 1_700_000_000_000_000_000  # [ns]
 
 
-def frame(n_bodies: int = 4) -> MocapFrame:
-    bodies = [MocapBody(f"r{i}", "robot", (0.1 * i, -0.2), (0.01, -0.5), True) for i in range(n_bodies - 2)]
-    bodies += [
-        MocapBody("t0", "target", (1.5, 0.0), None, valid=False),
-        MocapBody("o0", "obstacle", (0.0, 0.3), None, True),
-    ]
-    return MocapFrame(seq=7, t_ns=T0, bodies=tuple(bodies))
+def frame() -> MocapFrame:
+    """Two moving robots, a lost target without velocity, an obstacle."""
+    return mocap_frame(
+        7,
+        T0,
+        robots={f"r{i}": At((0.1 * i, -0.2), (0.01, -0.5)) for i in range(2)},
+        targets={"t0": At((1.5, 0.0), None, valid=False)},
+        obstacles={"o0": (0.0, 0.3)},
+    )
 
 
 def command() -> RobotCommand:

@@ -14,10 +14,10 @@ import zenoh
 
 from onboard import keys, protocol
 from onboard.errors import ConfigError
-from onboard.protocol import MissionCommand, MissionVerifier, MocapBody, MocapFrame
+from onboard.protocol import MissionCommand, MissionVerifier, MocapFrame
 from onboard.zsession import FORK_EXIT_CODE, ZenohSession, load_config, loopback_config, open_session
 from tests.conftest import free_port, wait_until
-from tests.messages import robot_status
+from tests.messages import At, mocap_frame, robot_status
 
 FLEET = "lab1"
 KEY = b"k" * 32
@@ -54,15 +54,12 @@ def publish_until_received(
 
 
 def frame() -> MocapFrame:
-    return MocapFrame(
-        seq=42,
-        t_ns=1_700_000_000_123_456_789,
-        bodies=(
-            MocapBody("r1", "robot", (0.25, -0.5), (0.1, 0.0), valid=True),
-            MocapBody("r2", "robot", (-1.0, 1.0), (0.0, -0.3), valid=False),
-            MocapBody("t0", "target", (0.0, 0.0), (0.05, 0.05), valid=True),
-            MocapBody("o0", "obstacle", (0.4, 0.4), None, valid=True),
-        ),
+    return mocap_frame(
+        42,
+        1_700_000_000_123_456_789,
+        robots={"r1": At((0.25, -0.5), (0.1, 0.0)), "r2": At((-1.0, 1.0), (0.0, -0.3), valid=False)},
+        targets={"t0": At((0.0, 0.0), (0.05, 0.05))},
+        obstacles={"o0": (0.4, 0.4)},
     )
 
 

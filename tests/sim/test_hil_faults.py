@@ -1,4 +1,4 @@
-"""Fault acceptance of issue 7 on real HIL processes (`meca hil --faults`), judged from the MCAP flight log.
+"""Fault acceptance on real HIL processes (`meca hil --faults`), judged from the MCAP flight log.
 
 Each test flies one mission of seed 6 (a layout whose unfaulted mission succeeds in about 2-3 s) with one
 fault file of deploy/faults and checks what the recorder saw: commands, statuses, mission states, liveliness
@@ -37,7 +37,11 @@ FAULTS = REPO / "deploy" / "faults"
 FLEET = load_fleet(REPO / "deploy" / "fleet.yaml")
 SEED = "6"
 MS = 1_000_000
-pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="no shipped model in deploy/models yet")
+pytestmark = [
+    pytest.mark.hil,
+    pytest.mark.slow,
+    pytest.mark.skipif(not MODEL.exists(), reason="no shipped model in deploy/models yet"),
+]
 
 
 @dataclass
