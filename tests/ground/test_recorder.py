@@ -212,6 +212,7 @@ def publish_fleet(port: int, fleet: str, duration_s: float, rate_hz: float, n_ro
     print(json.dumps({"counts": counts, "max_late_s": late_ns / 1e9, "wall_s": wall_s}), flush=True)
 
 
+@pytest.mark.slow
 def test_ten_robots_status_and_mocap_at_100_hz_for_60_s_are_all_recorded_and_valid(
     repo_root, tmp_path, zenoh_factory
 ):
@@ -362,6 +363,7 @@ def test_close_finishes_a_complete_file_quickly_and_twice_is_harmless(recording,
     assert meta["recorder_end"][0]["messages"] == str(len(msgs))
 
 
+@pytest.mark.slow
 def test_no_message_waits_longer_than_the_flush_interval_before_reaching_the_file(
     recording, zenoh_pair, tmp_path
 ):
@@ -528,6 +530,7 @@ def test_recorder_refuses_bad_arguments(zenoh_pair, tmp_path):
     rec.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_meca_log_record_finishes_the_file_on_a_signal(repo_root, tmp_path, zenoh_factory, sig):
     port = free_port()

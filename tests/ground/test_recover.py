@@ -123,6 +123,7 @@ def record_ends(data: bytes) -> list[int]:
     return ends
 
 
+@pytest.mark.slow
 def test_recovers_every_message_of_the_complete_chunks_whatever_byte_the_file_ends_at(tmp_path):
     full = tmp_path / "full.mcap"
     written = write_sample(full)
@@ -340,6 +341,7 @@ def start_recorder(
     return proc, lines
 
 
+@pytest.mark.slow
 def test_sigkilled_recorder_process_loses_nothing_older_than_one_second(repo_root, tmp_path, zenoh_factory):
     import zenoh
 

@@ -360,6 +360,7 @@ def test_a_file_that_is_not_mcap_is_a_review_error(tmp_path):
         review(tmp_path / "missing.mcap")
 
 
+@pytest.mark.slow
 def test_the_benchmark_flight_is_reviewed_like_its_live_judge_saw_it(tmp_path):
     path = tmp_path / "bench.mcap"
     info = synthesize_flight(path, minutes=0.5, robots=6, targets=2)
@@ -372,6 +373,7 @@ def test_the_benchmark_flight_is_reviewed_like_its_live_judge_saw_it(tmp_path):
     assert "r4" in r.mocap["bodies_lost"]
 
 
+@pytest.mark.slow
 def test_meca_bench_review_reports_the_timings(tmp_path):
     data = run_meca_json("bench", "review", "--minutes", "0.1", "--robots", "6", "--json")
     assert data["cli_rc"] == 0 and data["agree"] is True

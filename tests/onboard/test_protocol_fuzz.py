@@ -18,6 +18,7 @@ import random
 import string
 
 import jsonschema
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -36,6 +37,8 @@ from onboard.protocol import (
     SignedMission,
     WireError,
 )
+
+pytestmark = pytest.mark.slow
 
 KEY = b"fuzz-key-0123456789abcdef0123456"
 MUTATION_EXAMPLES = 250

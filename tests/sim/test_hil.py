@@ -16,7 +16,11 @@ from tests.conftest import run_hil
 
 REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "deploy" / "models" / "meca_rg.onnx"
-pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="no shipped model in deploy/models yet")
+pytestmark = [
+    pytest.mark.hil,
+    pytest.mark.slow,
+    pytest.mark.skipif(not MODEL.exists(), reason="no shipped model in deploy/models yet"),
+]
 
 
 def _processes(tmp_path: Path) -> dict[int, str]:

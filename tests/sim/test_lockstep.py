@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import pytest
+
 from onboard.config import load_fleet, load_mission
 from sim.lockstep import lockstep_eval
 from tests.conftest import REPO_ROOT, run_meca_json
+
+pytestmark = pytest.mark.slow
 
 FLEET = REPO_ROOT / "deploy" / "fleet.yaml"
 MISSION = REPO_ROOT / "deploy" / "mission.yaml"

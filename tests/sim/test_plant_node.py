@@ -22,6 +22,8 @@ from sim.plant import PlantControl, decode_truth, encode_control
 from tests.conftest import REPO_ROOT, free_port, wait_until
 from tests.messages import mission_state
 
+pytestmark = pytest.mark.slow
+
 FLEET = "demo"  # deploy/fleet.yaml
 # Clear of each other, of r1's path along y = 0 and of the obstacles at (0.4, 0.3) and (-0.5, -0.4).
 START = {

@@ -29,6 +29,7 @@ def test_the_paper_numbers_are_tables_one_and_two():
     }
 
 
+@pytest.mark.slow
 def test_a_sweep_ranks_presets_by_rms_and_resumes_without_rerunning(tmp_path):
     grid = Grid(("vertex",), (1.5, 5.0), ("norm",), (0.0,))
     calls = []
@@ -80,6 +81,7 @@ def test_presets_within_the_tie_band_are_ordered_by_mel():
         (("--sensing", "x"), "numbers"),
     ],
 )
+@pytest.mark.slow
 def test_the_cli_refuses_a_bad_grid_in_one_line_with_exit_2(tmp_path, args, names):
     out = subprocess.run(
         [sys.executable, "-m", "onboard", "study", "calibrate", "--out", str(tmp_path), *args],
@@ -97,6 +99,7 @@ def test_parse_grid_builds_every_combination():
     assert len(grid.presets()) == 8
 
 
+@pytest.mark.slow
 def test_the_choice_is_the_feasible_tied_preset_with_the_lowest_mel(tmp_path):
     from sim.study import PAPER_RG_FAST, choose
 

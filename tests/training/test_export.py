@@ -226,6 +226,7 @@ def test_policy_model_refuses_another_layout_version_or_other_physics(tmp_path):
     assert "dt_s=0.05" in one_line_error(excinfo)
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip_restores_actor_critic_optimizer_and_rng(tmp_path):
     actor = make_actor("rg")
     critic = Critic(CriticConfig(n_agents=6, hidden=16, embed_dim=actor.config.hidden))
@@ -284,6 +285,7 @@ def test_export_finds_the_training_pads_in_the_pads_part_or_the_train_config():
     assert checkpoint_pads({"train_config": {"lr": 1e-3}}) is None
 
 
+@pytest.mark.slow
 def test_meca_export_writes_model_and_manifest_end_to_end(tmp_path):
     actor = make_actor("rg")
     train_config = {"env": {"n_robots": 6, "n_targets": 2}, "lr": 3e-4}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
 import torch
 
 from training.config import DaggerConfig, StageConfig, TrainConfig
@@ -29,6 +30,7 @@ def _tiny(**kw) -> TrainConfig:
     return dataclasses.replace(base, **kw)
 
 
+@pytest.mark.slow
 def test_short_run_raises_success_on_trivial_task(tmp_path):
     cfg = _tiny(n_envs=48, stages=(StageConfig(target_speed=0.0, dagger_iters=6, updates=1),))
     tr = Trainer(cfg, tmp_path)
@@ -53,6 +55,7 @@ def test_resume_gives_the_same_next_update(tmp_path):
     assert a.state.global_update == b.state.global_update == 3
 
 
+@pytest.mark.slow
 def test_dagger_fits_the_movement_model_only_when_asked(tmp_path):
     """dagger.train_movement: the movement model learns during imitation (its loss falls), else it stays at
     its initialization while the policy imitates."""
@@ -120,6 +123,7 @@ def test_a_ppo_stage_with_bc_coef_adds_the_experts_cross_entropy(tmp_path):
     assert ro["expert_actions"] is None and "imitation_loss" not in plain._ppo_update(ro)
 
 
+@pytest.mark.slow
 def test_dagger_teams_split_the_env_slots_and_share_one_data_set(tmp_path):
     cfg = _tiny(
         n_robots=6,
