@@ -39,7 +39,7 @@ def _add_zenoh_arg(parser: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.HelpFormatter]) -> None:
-    from onboard.commands import add_fleet_mission_args  # stdlib only, like this module
+    from onboard.commands import TIME_SCALE_PROCESS_HELP, add_fleet_mission_args  # stdlib only
 
     ground = sub.add_parser(
         "ground",
@@ -104,7 +104,7 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
         "--time-scale",
         type=_positive,
         metavar="S",
-        help="run the clock S times faster than real time (default: MECA_TIME_SCALE or 1)",
+        help=TIME_SCALE_PROCESS_HELP,
     )
     ground.add_argument("--epoch-ns", type=int, metavar="NS", help="shared epoch of a scaled clock [ns]")
     _add_zenoh_arg(ground)
@@ -116,8 +116,8 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
         description=(
             "Mission commands from any shell on the fleet's network, signed with the fleet key. Each opens\n"
             "its own zenoh session (the fleet's zenoh.ground config, or --zenoh) and reads the fleet roster\n"
-            "from liveliness tokens and status messages. Exit code 0 when every enabled robot confirmed,\n"
-            "1 when any is lost or did not confirm, 2 on a configuration error."
+            "from liveliness tokens and status messages. Exit code 0 when every enabled robot confirmed\n"
+            "(status: answered), 1 when any is lost or did not confirm, 2 on a configuration error."
         ),
         epilog="Examples:\n  meca mission status\n  meca mission estop --fleet deploy/fleet.yaml",
         formatter_class=formatter_class,
@@ -142,8 +142,9 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
         ),
         "status": (
             "show the fleet roster and the mission state",
-            "Listen for about a second, then print the station's mission state and each robot's health\n"
-            "(alive / stale / lost), state and status latency.",
+            "Listen for --gather seconds, then print the station's mission state and each robot's health\n"
+            "(alive / stale / lost), state and status latency. Exit code 0 when every enabled robot\n"
+            "answered (alive or stale), 1 when any is lost (as when nothing runs at all).",
         ),
     }
     for action, (help_text, description) in actions.items():
@@ -257,6 +258,8 @@ def _mission(args: argparse.Namespace) -> int:
             repeat_s=getattr(args, "repeat", 1.0),
             out=text,
         )
+    if args.action == "status" and any(h.health == "lost" for h in report.robots.values()):
+        rc = 1  # the exit code the help states: a lost robot did not answer
     if args.json:
         print(report_json(report))
     else:

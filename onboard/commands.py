@@ -20,6 +20,13 @@ if TYPE_CHECKING:
 DEFAULT_FLEET = "deploy/fleet.yaml"
 DEFAULT_MISSION = "deploy/mission.yaml"
 
+# What --time-scale S means wherever it is accepted (onboard.clock: clock time = epoch + S * wall time since
+# the epoch); every command that takes it words its help with this phrase.
+TIME_SCALE_HELP = "clock seconds per wall second (2: twice as fast as real time, 0.5: half as fast)"
+TIME_SCALE_PROCESS_HELP = (
+    f"{TIME_SCALE_HELP}; the same for every process of the run (default: $MECA_TIME_SCALE or 1)"
+)
+
 
 def add_fleet_mission_args(
     parser: argparse.ArgumentParser, *, fleet: bool = True, mission: bool = True
@@ -178,7 +185,7 @@ def _register_onboard(sub: argparse._SubParsersAction, formatter_class: type[arg
         "--time-scale",
         type=_positive_float,
         metavar="S",
-        help="clock seconds per wall second, as every process of the run (default: $MECA_TIME_SCALE or 1)",
+        help=TIME_SCALE_PROCESS_HELP,
     )
     agent.add_argument(
         "--epoch-ns", type=int, metavar="NS", help="epoch of a scaled clock (default: $MECA_EPOCH_NS or now)"

@@ -19,6 +19,19 @@ def _speeds(text: str) -> list[float]:
     return vals
 
 
+def _speed(text: str) -> float:
+    vals = _speeds(text)
+    if len(vals) != 1:
+        raise argparse.ArgumentTypeError(f"expected one speed in [0, 5] m/s, got {text!r}")
+    return vals[0]
+
+
+def _time_scale_help(process: bool = False) -> str:
+    from onboard.commands import TIME_SCALE_HELP, TIME_SCALE_PROCESS_HELP  # stdlib only, like this module
+
+    return TIME_SCALE_PROCESS_HELP if process else TIME_SCALE_HELP
+
+
 def _positive(text: str) -> int:
     v = int(text)
     if v <= 0:
@@ -111,16 +124,26 @@ def register(sub, fmt) -> None:
         help="draw one episode's trajectories to a PNG",
         formatter_class=fmt,
         description="Run one episode of the vectorized env with a policy and draw the robot and target paths,\n"
-        "obstacles and the rho circles at the end, coloured by assigned group.",
-        epilog="example:\n  meca sim render --policy nodrl --speed 0.4 --seed 3 -o episode.png",
+        "obstacles and the rho circles at the end, robots coloured by assigned group (the colours of\n"
+        "`meca log review --plot`), with a legend. Prints the path it wrote and the episode's outcome.",
+        epilog="example:\n  meca sim render --policy nodrl --speed 0.4 --seed 3 -o episode.png\n"
+        "  meca sim render --policy deploy/models/meca_rg.onnx --speed 0.8 -o runs/render/rg-0.8.png",
     )
-    r.add_argument("--policy", default="nodrl", help="nodrl, random or PATH.onnx")
-    r.add_argument("--n-robots", type=_positive, default=6)
-    r.add_argument("--n-targets", type=_positive, default=2)
-    r.add_argument("--n-obstacles", type=int, default=2)
-    r.add_argument("--speed", type=float, default=0.0, help="target max speed [m/s]")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("-o", "--output", default="episode.png")
+    r.add_argument(
+        "--policy", default="nodrl", help="nodrl, expert, random or PATH.onnx (default: %(default)s)"
+    )
+    r.add_argument("--n-robots", type=_positive, default=6, help="robots (default: %(default)s)")
+    r.add_argument("--n-targets", type=_positive, default=2, help="targets (default: %(default)s)")
+    r.add_argument("--n-obstacles", type=int, default=2, help="obstacles (default: %(default)s)")
+    r.add_argument("--speed", type=_speed, default=0.0, help="target max speed [m/s] (default: %(default)s)")
+    r.add_argument("--seed", type=int, default=0, help="episode seed (default: %(default)s)")
+    r.add_argument(
+        "-o",
+        "--output",
+        default="episode.png",
+        metavar="PNG",
+        help="the PNG to write, relative to the current folder (default: %(default)s)",
+    )
     r.set_defaults(func=_render)
     _register_plant(sim_sub, fmt)
     _register_lockstep(sim_sub, fmt)
@@ -132,8 +155,10 @@ def register(sub, fmt) -> None:
         description=(
             "Start a zenoh router, the pymunk plant, one onboard agent per enabled robot and, per mission, a\n"
             "ground station that records an MCAP flight log; all are separate processes talking zenoh on\n"
-            "127.0.0.1. Reports the success rate (paper and strict criteria), mission length, contacts,\n"
-            "minimum separations and command latency. Faults come from a YAML file (see sim/faults.py)."
+            "127.0.0.1. Reports the success rate (paper and strict criteria), mission length, and from the\n"
+            "plant's truth: contacts by kind, minimum separations and the command age on arrival at the\n"
+            "plant, with a hint when the plant fell behind real time. Faults come from a YAML file (see\n"
+            "sim/faults.py)."
         ),
         epilog="examples:\n  meca hil --missions 5 --seed 1\n"
         "  meca hil --missions 1 --faults deploy/faults/estop.yaml --json",
@@ -204,7 +229,7 @@ def _fleet_and_mission(p) -> None:
 def _register_lockstep(sim_sub, fmt) -> None:
     p = sim_sub.add_parser(
         "lockstep",
-        help="the onboard pipeline on the pymunk plant in one process: S% without zenoh, in seconds",
+        help="the onboard pipeline on the pymunk plant in one process: S%% without zenoh, in seconds",
         formatter_class=fmt,
         description=(
             "Fly HIL's missions without transport: every 0.1 s of plant time, the true plant state goes\n"
@@ -280,7 +305,7 @@ def _register_plant(sim_sub, fmt) -> None:
         "--time-scale",
         type=_pos_float,
         metavar="S",
-        help="clock seconds per wall second, as every process of the run (default: $MECA_TIME_SCALE or 1)",
+        help=_time_scale_help(process=True),
     )
     p.add_argument(
         "--epoch-ns", type=int, metavar="NS", help="epoch of a scaled clock (default: $MECA_EPOCH_NS or now)"
@@ -406,18 +431,13 @@ def _eval(args) -> int:
     total = len(args.speeds) * args.seeds * args.episodes
     done = [0]
     results = []
-    progress = None
-    if sys.stderr.isatty():
-        from rich.progress import Progress
-
-        progress = Progress(transient=True)
-        task = progress.add_task("episodes", total=total)
-        progress.start()
+    progress = _progress_bar(total)
+    task = progress.task_ids[0] if progress is not None else None
     for speed in args.speeds:
 
         def tick(n, speed=speed):
             done[0] += n
-            if progress:
+            if progress is not None:
                 progress.update(task, completed=done[0], description=f"speed {speed:.2f}")
 
         try:
@@ -442,9 +462,9 @@ def _eval(args) -> int:
             )
         except ValueError as exc:
             raise MecaError(str(exc)) from None
-        if not progress:
+        if progress is None:
             print(f"speed {speed:.2f}: {done[0]}/{total} episodes", file=sys.stderr)
-    if progress:
+    if progress is not None:
         progress.stop()
     if args.json:
         print(json.dumps(results_json(results)))
@@ -458,13 +478,35 @@ def _eval(args) -> int:
     return 0
 
 
+def _progress_bar(total: int):
+    """A started rich progress bar at a terminal; None (plain progress lines) when stderr is not a TTY or
+    rich (the ground extra) is not installed."""
+    if not sys.stderr.isatty():
+        return None
+    try:
+        from rich.progress import Progress
+    except ImportError:
+        return None
+    progress = Progress(transient=True)
+    progress.add_task("episodes", total=total)
+    progress.start()
+    return progress
+
+
 def _render(args) -> int:
+    from pathlib import Path
+
     from sim.render import render_episode
 
+    output = Path(args.output)
+    if output.parent != Path() and not output.parent.is_dir():
+        output.parent.mkdir(parents=True)
     out = render_episode(
-        args.policy, args.n_robots, args.n_targets, args.n_obstacles, args.speed, args.seed, args.output
+        args.policy, args.n_robots, args.n_targets, args.n_obstacles, args.speed, args.seed, output
     )
-    print(f"wrote {args.output}: {out}")
+    verdict = "success" if out.get("success") else "no success"
+    print(f"wrote {output.resolve()} ({args.policy}, speed {args.speed:g} m/s, seed {args.seed}: {verdict})")
+    print(f"  outcome {out}")
     return 0
 
 
@@ -478,7 +520,12 @@ def add_hil_args(p, out_default: str = "runs/hil") -> None:
     p.add_argument("--model", help="ONNX model for the agents (default: the mission's)")
     p.add_argument("--manifest", help="model manifest (default: next to the model)")
     p.add_argument(
-        "--time-scale", type=float, default=1.0, help="clock speed-up for every process (default 1)"
+        "--time-scale",
+        type=_pos_float,
+        default=1.0,
+        metavar="S",
+        help=f"{_time_scale_help()}, given to every process of the run; below 1 where a loaded machine\n"
+        "falls behind real time (default: %(default)s)",
     )
     p.add_argument("--out", default=out_default, help=f"folder for logs and flights (default {out_default})")
 
@@ -516,7 +563,10 @@ def _hil(args) -> int:
     return 0
 
 
-def _print_summary(s: dict) -> None:
+def _print_summary(s: dict, prog: str = "meca hil") -> None:
+    """The run's summary: each figure says what measured it (the plant's truth, the ground's verdict)."""
+    from sim.hil import format_contacts
+
     def fmt(x, nd=2, unit=""):
         return "n/a" if x is None else f"{round(x, nd)}{unit}"
 
@@ -524,10 +574,25 @@ def _print_summary(s: dict) -> None:
         f"missions {s['missions']}: success {100 * s['success_rate']:.1f}% (paper),"
         f" {100 * s['success_rate_strict']:.1f}% (strict); mean time to success {fmt(s['mel_s'], 2, ' s')}"
     )
+    print(f"plant: contacts {format_contacts(s['contacts'])}")
     print(
-        f"contacts: {s['contacts']}; min separation robot-robot/obstacle {fmt(s['min_separation_m'], 3, ' m')};"
-        f" command latency p99 {fmt(s['latency_ms_p99'], 2, ' ms')}"
+        f"plant: collisions (robot-robot, robot-obstacle) {s['collisions']}"
+        f" in {s['missions_with_collision']} missions;"
+        f" min separation robot-robot/obstacle {fmt(s['min_separation_m'], 3, ' m')}"
     )
+    print(
+        "plant: command age on arrival (agent stamp -> plant received) p99"
+        f" {fmt(s['latency_ms_p99'], 1, ' ms')}" + (" (worst mission)" if s["missions"] > 1 else "")
+    )
+    behind = s.get("plant_mocap") or {}
+    if behind.get("fell_behind"):
+        print(
+            f"note: the plant fell behind real time: it skipped {behind['skipped']} of"
+            f" {behind['captured'] + behind['skipped']} mocap captures"
+            f" ({100 * behind['skipped_fraction']:.1f}%),\n"
+            "      a sign of a loaded machine, which makes the figures above worse than the stack's own.\n"
+            f"      Try `{prog} --time-scale 0.5` (every process's clock at half speed) or close other work."
+        )
 
 
 def _demo(args) -> int:
@@ -537,7 +602,7 @@ def _demo(args) -> int:
     print(f"separate processes over zenoh on 127.0.0.1); logs and the flight log go to {args.out}\n")
     summary = run_hil(_hil_options(args, 1, view=not args.no_view and sys.stdout.isatty(), log=print))
     print()
-    _print_summary(summary)
+    _print_summary(summary, prog="meca demo")
     mcap = summary["per_mission"][0]["mcap"] if summary["per_mission"] else None
     print(f"flight log: {mcap}" if mcap else "no flight log was written")
     if mcap:  # the review report, by the same command a user runs on any flight log

@@ -78,6 +78,7 @@ class MissionResult:
     contacts: dict = field(default_factory=dict)
     min_separation_m: dict = field(default_factory=dict)
     latency_ms_p99: float | None = None
+    plant_mocap: dict = field(default_factory=dict)  # the plant's mocap counts since it started
     ground_rc: int | None = None
     mcap: str | None = None
     faults: list = field(default_factory=list)
@@ -327,12 +328,12 @@ def run_hil(opts: HilOptions) -> dict:
                 seed = opts.seed * 10_000 + m
                 res = _one_mission(run, m, seed)
                 results.append(res)
-                contacts = sum(v for k, v in res.contacts.items() if k != "robot_target")
                 elapsed = None if res.elapsed_s is None else round(res.elapsed_s, 2)
                 opts.log(
                     f"hil: mission {m + 1}/{opts.missions} seed {seed}: {res.state}"
                     f" (paper {'yes' if res.success_paper else 'no'},"
-                    f" strict {'yes' if res.success_strict else 'no'}, {elapsed} s, contacts {contacts})"
+                    f" strict {'yes' if res.success_strict else 'no'}, {elapsed} s);"
+                    f" plant contacts {format_contacts(res.contacts)}"
                     + (f"; ERROR: {res.error}" if res.error else "")
                 )
                 run.check_infrastructure()
@@ -466,6 +467,7 @@ def _one_mission(run: _Run, m: int, seed: int) -> MissionResult:
         res.contacts = dict(truth.get("contacts", {}))
         res.min_separation_m = dict(truth.get("min_separation_m", {}))
         res.latency_ms_p99 = (truth.get("cmd_latency_ms") or {}).get("p99")
+        res.plant_mocap = dict(truth.get("mocap") or {})
     errors = []
     if hung:
         errors.append(f"{name} did not end within the mission's time (stopped)")
@@ -502,7 +504,64 @@ def _apply_fault(f: Fault, run: _Run) -> dict:
     return what
 
 
+# The plant's contact kinds (sim.plant.CONTACT_KINDS) in the order a summary names them. A contact's total
+# leaves robot-target touches out: encircling robots brush their target, which is no collision.
+CONTACT_ORDER = (
+    "robot_robot",
+    "robot_obstacle",
+    "robot_wall",
+    "target_target",
+    "target_obstacle",
+    "target_wall",
+    "robot_target",
+)
+UNCOUNTED_CONTACTS = ("robot_target",)
+# Skipped mocap captures per capture (since the plant started, its start-up included) from which a summary
+# says the plant fell behind real time: a plant that misses one capture in twenty is starved of CPU.
+BEHIND_FRACTION = 0.05
+
+
+def contacts_total(contacts: dict) -> int:
+    """Contact events of every kind but robot-target (UNCOUNTED_CONTACTS)."""
+    return int(sum(v for k, v in contacts.items() if k not in UNCOUNTED_CONTACTS))
+
+
+def format_contacts(contacts: dict) -> str:
+    """'5 (robot-robot 0, ..., target-target 2, ...; robot-target 4 not counted)': the total, then every
+    kind the plant reported by name."""
+    kinds = [k for k in CONTACT_ORDER if k in contacts] + sorted(set(contacts) - set(CONTACT_ORDER))
+    counted = [f"{k.replace('_', '-')} {int(contacts[k])}" for k in kinds if k not in UNCOUNTED_CONTACTS]
+    uncounted = [f"{k.replace('_', '-')} {int(contacts[k])}" for k in kinds if k in UNCOUNTED_CONTACTS]
+    text = f"{contacts_total(contacts)} ({', '.join(counted) or 'none reported'}"
+    return text + (f"; {', '.join(uncounted)} not counted)" if uncounted else ")")
+
+
+def _contact_kinds(results: list[MissionResult]) -> list[str]:
+    """The robot kinds always, the other kinds the plant reported, in CONTACT_ORDER (unknown ones last)."""
+    seen = {k for r in results for k in r.contacts} | {k for k in CONTACT_ORDER if k.startswith("robot_")}
+    return [k for k in CONTACT_ORDER if k in seen] + sorted(seen - set(CONTACT_ORDER))
+
+
+def _behind(results: list[MissionResult]) -> dict:
+    """How far the plant fell behind real time over the run: mocap captures it made and skipped (counts
+    since the plant started, so the last mission's are the run's), the skipped fraction and whether it
+    reaches BEHIND_FRACTION."""
+    last = next((r.plant_mocap for r in reversed(results) if r.plant_mocap), {})
+    captured, skipped = int(last.get("captured", 0)), int(last.get("skipped", 0))
+    fraction = skipped / (captured + skipped) if captured + skipped else None
+    return {
+        "captured": captured,
+        "skipped": skipped,
+        "skipped_fraction": fraction,
+        "fell_behind": fraction is not None and fraction >= BEHIND_FRACTION,
+    }
+
+
 def summarize(results: list[MissionResult]) -> dict:
+    """The run's summary (`meca hil --json`). contacts: the plant's events by kind (every kind it reports),
+    contacts_total: those of every kind but robot-target, collisions: robot-robot and robot-obstacle only.
+    latency_ms_p99: the worst mission's p99 of the command age at the plant (the agent's stamp t_ns ->
+    the plant received it). plant_mocap: the plant's captures and those it skipped for falling behind."""
     n = len(results)
     ok = [r for r in results if r.success_paper]
 
@@ -523,7 +582,8 @@ def summarize(results: list[MissionResult]) -> dict:
         "missions_with_collision": sum(
             1 for r in results if r.contacts.get("robot_robot", 0) + r.contacts.get("robot_obstacle", 0)
         ),
-        "contacts": {k: total(k) for k in ("robot_robot", "robot_obstacle", "robot_target", "robot_wall")},
+        "contacts": {k: total(k) for k in _contact_kinds(results)},
+        "contacts_total": sum(contacts_total(r.contacts) for r in results),
         # smallest robot-robot or robot-obstacle surface gap of any mission [m] (negative: overlap)
         "min_separation_m": min(
             (v for v in (min_sep("robot_robot"), min_sep("robot_obstacle")) if v is not None), default=None
@@ -532,6 +592,7 @@ def summarize(results: list[MissionResult]) -> dict:
             k: min_sep(k) for k in ("robot_robot", "robot_obstacle", "robot_target")
         },
         "latency_ms_p99": max(lats) if lats else None,
+        "plant_mocap": _behind(results),
         "errors": [f"mission {r.index}: {r.error}" for r in results if r.error],
         "per_mission": [r.__dict__ | {"faults": [f.__dict__ for f in r.faults]} for r in results],
     }

@@ -1,4 +1,8 @@
-"""Draw one simulated episode (paths, obstacles, rho circles, groups) to a PNG, for eyeballing a controller."""
+"""Draw one simulated episode (paths, obstacles, rho circles, groups) to a PNG, for eyeballing a controller.
+
+The colours are those of the review's trajectory figure (`onboard.colours`): robots in their group's colour,
+targets black, obstacles grey, each target's rho circle dashed in its group's colour.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard import spec
+from onboard import colours, spec
 from sim.evaluate import make_policy
 
-GROUP_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink")
+DEFAULT_OUTPUT = "episode.png"
+TITLE_WIDTH = 60  # characters per title line before it wraps
 
 
 def run_episode(policy_spec: str, n_robots: int, n_targets: int, n_obstacles: int, speed: float, seed: int):
@@ -46,6 +51,11 @@ def run_episode(policy_spec: str, n_robots: int, n_targets: int, n_obstacles: in
     return np.array(robots), np.array(targets), obstacles, groups[-1], outcome
 
 
+def policy_label(policy_spec: str) -> str:
+    """The policy as a title names it: a file's name without its folders, else the spec as given."""
+    return Path(policy_spec).name if policy_spec.endswith(".onnx") or "/" in policy_spec else policy_spec
+
+
 def render_episode(
     policy_spec: str,
     n_robots: int,
@@ -53,35 +63,61 @@ def render_episode(
     n_obstacles: int,
     speed: float,
     seed: int,
-    output: str | Path,
+    output: str | Path = DEFAULT_OUTPUT,
 ) -> dict:
-    try:
-        import matplotlib
+    """Run one episode and write its figure to `output`; returns the episode's outcome."""
+    import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ModuleNotFoundError:
-        from onboard.errors import MecaError
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
 
-        raise MecaError("matplotlib is missing: pip install 'meca-hil[ground]'") from None
     robots, targets, obstacles, groups, outcome = run_episode(
         policy_spec, n_robots, n_targets, n_obstacles, speed, seed
     )
-    fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
+    fig = episode_figure(plt, robots, targets, obstacles, groups, outcome, policy_spec, speed, seed)
+    fig.savefig(output)
+    plt.close(fig)
+    return outcome
+
+
+def episode_figure(plt, robots, targets, obstacles, groups, outcome, policy_spec, speed, seed):
+    """The figure of one episode: robots (T, N, 2), targets (T, K, 2), obstacles (L, 2), the final groups
+    (N,) and the outcome dict of `run_episode`."""
+    import textwrap
+
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle, Rectangle
+
+    fig, ax = plt.subplots(figsize=(6, 6.4), dpi=120)
     half = spec.TARGET_BOX_SIDE_M / 2
-    ax.add_patch(plt.Rectangle((-half, -half), 2 * half, 2 * half, fill=False, ls="--", color="grey"))
+    ax.add_patch(Rectangle((-half, -half), 2 * half, 2 * half, fill=False, ls="--", ec=colours.ARENA))
     for o in obstacles:
-        ax.add_patch(plt.Circle(o, spec.OBSTACLE_RADIUS_M, color="black"))
+        ax.add_patch(
+            Circle(o, spec.OBSTACLE_RADIUS_M, fc=colours.OBSTACLE_FACE, ec=colours.OBSTACLE_EDGE, zorder=2)
+        )
     for k in range(targets.shape[1]):
-        c = GROUP_COLOURS[k % len(GROUP_COLOURS)]
-        ax.plot(targets[:, k, 0], targets[:, k, 1], color="red", lw=1)
-        ax.add_patch(plt.Circle(targets[-1, k], spec.TARGET_RADIUS_M, color="red"))
-        ax.add_patch(plt.Circle(targets[-1, k], spec.RHO_M, fill=False, color=c, ls=":"))
+        ax.plot(targets[:, k, 0], targets[:, k, 1], color=colours.TARGET, lw=1.2, ls=":", zorder=3)
+        ax.add_patch(Circle(targets[-1, k], spec.TARGET_RADIUS_M, color=colours.TARGET, zorder=6))
+        ax.add_patch(
+            Circle(targets[-1, k], spec.RHO_M, fill=False, ec=colours.group_colour(k), ls="--", zorder=5)
+        )
     for i in range(robots.shape[1]):
-        c = GROUP_COLOURS[int(groups[i]) % len(GROUP_COLOURS)]
-        ax.plot(robots[:, i, 0], robots[:, i, 1], color=c, lw=1, alpha=0.8)
-        ax.plot(*robots[0, i], "o", ms=3, color=c, alpha=0.5)
-        ax.add_patch(plt.Circle(robots[-1, i], spec.ROBOT_RADIUS_M, color=c))
+        c = colours.group_colour(int(groups[i]))
+        ax.plot(robots[:, i, 0], robots[:, i, 1], color=c, lw=1, alpha=0.8, zorder=3)
+        ax.plot(*robots[0, i], "o", ms=4, mfc="white", mec=c, zorder=4)
+        ax.add_patch(Circle(robots[-1, i], spec.ROBOT_RADIUS_M, fc=c, ec="k", lw=0.6, zorder=6))
+    handles = [
+        Line2D([], [], color=colours.group_colour(k), lw=1.5, label=f"group of target {k}")
+        for k in range(targets.shape[1])
+    ]
+    handles += [
+        Line2D([], [], color=colours.TARGET, ls=":", lw=1.2, label="target paths (disc: end)"),
+        Line2D([], [], color="0.4", ls="--", lw=1.0, label=f"rho = {spec.RHO_M:g} m at the end"),
+        Line2D([], [], marker="o", ls="", mfc="white", mec="0.3", label="robot start (disc: end)"),
+        Line2D([], [], marker="o", ls="", ms=9, mfc=colours.OBSTACLE_FACE, mec=colours.OBSTACLE_EDGE,
+               label="obstacle"),
+    ]  # fmt: skip
+    ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.85)
     ax.set_aspect("equal")
     lim = half + 0.1
     ax.set_xlim(-lim, lim)
@@ -89,8 +125,7 @@ def render_episode(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     verdict = "success" if outcome.get("success") else "no success"
-    ax.set_title(f"{policy_spec}  speed {speed:.2f} m/s  seed {seed}: {verdict} in {len(robots) - 1} steps")
+    title = f"{policy_label(policy_spec)}  speed {speed:.2f} m/s  seed {seed}: {verdict} in {len(robots) - 1} steps"
+    ax.set_title("\n".join(textwrap.wrap(title, TITLE_WIDTH, break_long_words=True)), fontsize=9)
     fig.tight_layout()
-    fig.savefig(output)
-    plt.close(fig)
-    return outcome
+    return fig

@@ -3,14 +3,16 @@ OUT_timeseries.png, drawn with matplotlib's Agg backend (no display needed).
 
 OUT.png: the arena box, the obstacles, each target's path, each robot's path in its group's colour (the
 group of the frame the mission succeeded on, else of the last tracked frame; faint outside the mission), and
-at the moment of success (else the mission's end) every robot as a disc and a dashed rho circle around every
-target; red crosses mark contacts, orange squares HOLD starts and magenta diamonds ESTOP starts.
+at the moment of success (else the mission's end) every robot as a disc labelled with its id and a dashed rho
+circle around every target; red crosses mark contacts, orange squares HOLD starts and magenta diamonds ESTOP
+starts; a legend names each. Colours: `onboard.colours`, the table `meca sim render` draws with too.
 
 OUT_timeseries.png, against seconds since the mission started: per group the mean radius error |dist - rho|
 (shaded up to the worst member), the mean spacing error |gap - d| between cyclic neighbours, the smallest
 surface gaps robot-robot / robot-obstacle / robot-target, and every robot's command latency (mocap capture to
-command received); D_thred, 0 and D are drawn as reference lines, the success moment as a vertical line and
-HOLD / ESTOP episodes as shaded spans.
+command received); D_thred, 0 and D are drawn as reference lines, the mission's start and end and the success
+moment as vertical lines and HOLD / ESTOP episodes as shaded spans; a key below the last panel explains the
+vertical lines and the shading.
 """
 
 from __future__ import annotations
@@ -22,11 +24,9 @@ import numpy as np
 
 from ground.flightlog.metrics import command_latencies
 from ground.flightlog.review import Review
-from onboard import spec
+from onboard import colours, spec
 
 MAX_POINTS = 4000  # per line: a 10-minute 100 Hz log has 60 000 frames, more than the figure's pixels
-GROUP_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:cyan", "tab:olive")
-UNASSIGNED = "0.55"
 
 
 def timeseries_path(out: str | os.PathLike[str]) -> Path:
@@ -40,7 +40,7 @@ def _stride(n: int) -> int:
 
 
 def _colour(k: int) -> str:
-    return GROUP_COLOURS[k % len(GROUP_COLOURS)] if k >= 0 else UNASSIGNED
+    return colours.group_colour(k)
 
 
 def plot_review(r: Review, out: str | os.PathLike[str], dpi: int = 110) -> tuple[Path, Path]:
@@ -97,21 +97,21 @@ def _trajectory_figure(plt, r: Review):
     step = _stride(fa.t_s.size)
     if setup.arena_m is not None:
         (x0, x1), (y0, y1) = setup.arena_m
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", lw=1.0, ec="0.4"))
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", lw=1.0, ec=colours.ARENA))
     for j, oid in enumerate(setup.obstacle_ids):
         p = fa.obstacles[:, j]
         ok = np.flatnonzero(np.isfinite(p[:, 0]))
         if ok.size:
             c = p[ok[0]]
             rad = setup.radii_m.get(oid, spec.OBSTACLE_RADIUS_M)
-            ax.add_patch(Circle(c, rad, fc="0.75", ec="0.35", lw=1.0, zorder=2))
+            ax.add_patch(Circle(c, rad, fc=colours.OBSTACLE_FACE, ec=colours.OBSTACLE_EDGE, lw=1.0, zorder=2))
             ax.annotate(oid, c, ha="center", va="center", fontsize=7, zorder=3)
     for k, tid in enumerate(setup.target_ids):
         p = fa.targets[::step, k]
-        ax.plot(p[:, 0], p[:, 1], color="k", lw=1.4, ls=":", zorder=3)
+        ax.plot(p[:, 0], p[:, 1], color=colours.TARGET, lw=1.4, ls=":", zorder=3)
         first = np.flatnonzero(np.isfinite(fa.targets[:, k, 0]))
         if first.size:
-            ax.plot(*fa.targets[first[0], k], marker="s", ms=6, mfc="white", mec="k", zorder=4)
+            ax.plot(*fa.targets[first[0], k], marker="s", ms=6, mfc="white", mec=colours.TARGET, zorder=4)
             ax.annotate(tid, fa.targets[first[0], k], xytext=(5, 5), textcoords="offset points", fontsize=8)
     for i in range(fa.robots.shape[1]):
         colour = _colour(int(groups[i]))
@@ -132,15 +132,25 @@ def _trajectory_figure(plt, r: Review):
             if np.isfinite(c).all():
                 ax.add_patch(Circle(c, r.rho_m, fill=False, ls="--", lw=1.2, ec=_colour(k), zorder=5))
                 rad = setup.radii_m.get(setup.target_ids[k], spec.TARGET_RADIUS_M)
-                ax.add_patch(Circle(c, rad, fc="k", ec="k", zorder=6))
+                ax.add_patch(Circle(c, rad, fc=colours.TARGET, ec=colours.TARGET, zorder=6))
         for i in range(fa.robots.shape[1]):
             c = fa.robots[frame, i]
             if np.isfinite(c).all():
                 rad = setup.radii_m.get(setup.robot_ids[i], spec.ROBOT_RADIUS_M)
                 ax.add_patch(Circle(c, rad, fc=_colour(int(groups[i])), ec="k", lw=0.6, alpha=0.85, zorder=6))
+                ax.annotate(
+                    setup.robot_ids[i],
+                    c,
+                    xytext=(6, 5),
+                    textcoords="offset points",
+                    fontsize=7,
+                    fontweight="bold",
+                    color=_colour(int(groups[i])),
+                    zorder=7,
+                )
     for e in r.contact_events:
-        ax.plot(*e["position_m"], marker="x", ms=9, mew=2.0, color="red", zorder=8)
-    marks = {"HOLD": ("s", "darkorange"), "ESTOP": ("D", "magenta")}
+        ax.plot(*e["position_m"], marker="x", ms=9, mew=2.0, color=colours.CONTACT, zorder=8)
+    marks = {"HOLD": ("s", colours.HOLD), "ESTOP": ("D", colours.ESTOP)}
     for e in r.episodes:
         i = setup.robot_ids.index(e["robot"]) if e["robot"] in setup.robot_ids else None
         if i is None:
@@ -154,20 +164,15 @@ def _trajectory_figure(plt, r: Review):
         Line2D([], [], color=_colour(k), lw=1.5, label=f"group of {t}")
         for k, t in enumerate(setup.target_ids)
     ]
+    at = "success" if v is not None and v.success_frame is not None else "the end"
     handles += [
-        Line2D([], [], color="k", ls=":", lw=1.4, label="target paths"),
-        Line2D(
-            [],
-            [],
-            color="0.4",
-            ls="--",
-            lw=1.0,
-            label=f"rho = {r.rho_m:g} m at "
-            + ("success" if v is not None and v.success_frame is not None else "the end"),
-        ),
+        Line2D([], [], color=colours.TARGET, ls=":", lw=1.4, label="target paths (square: start)"),
+        Line2D([], [], color="0.4", ls="--", lw=1.0, label=f"rho = {r.rho_m:g} m at {at}"),
+        Line2D([], [], marker="o", ls="", ms=5, mfc="white", mec="0.3", label="robot start"),
+        Line2D([], [], marker="o", ls="", ms=8, mfc="0.6", mec="k", label=f"robot at {at} (id beside)"),
     ]
     if r.contact_events:
-        handles.append(Line2D([], [], color="red", marker="x", ls="", mew=2, label="contact"))
+        handles.append(Line2D([], [], color=colours.CONTACT, marker="x", ls="", mew=2, label="contact"))
     for state, (m, col) in marks.items():
         if any(e["state"] == state for e in r.episodes):
             handles.append(Line2D([], [], color=col, marker=m, ls="", mfc="none", mew=1.8, label=state))
@@ -233,10 +238,10 @@ def _timeseries_figure(plt, r: Review):
         (fa.gap_rt, "robot-target", "tab:green"),
     ):
         ax_g.plot(t, min_over(gap)[::step], color=colour, lw=1.0, label=name)
-    ax_g.axhline(0.0, color="red", lw=0.9)
+    ax_g.axhline(0.0, color=colours.CONTACT, lw=0.9, label="0 (contact)")
     ax_g.axhline(spec.D_UNCOMFORTABLE_M, color="k", lw=0.8, ls=":", label=f"D = {spec.D_UNCOMFORTABLE_M:g} m")
     for e in r.contact_events:
-        ax_g.plot(e["t_s"], e["min_gap_m"], marker="x", color="red", ms=7, mew=1.8)
+        ax_g.plot(e["t_s"], e["min_gap_m"], marker="x", color=colours.CONTACT, ms=7, mew=1.8)
     ax_g.set_ylabel("smallest gap [m]")
     ax_g.legend(loc="upper right", fontsize=7, ncol=4)
     for i, rid in enumerate(setup.robot_ids):
@@ -248,7 +253,7 @@ def _timeseries_figure(plt, r: Review):
     if setup.robot_ids:
         ax_l.legend(loc="upper right", fontsize=7, ncol=min(len(setup.robot_ids), 10))
     ax_l.set_xlabel("t [s] since the mission started")
-    spans = {"HOLD": "darkorange", "ESTOP": "magenta"}
+    spans = {"HOLD": colours.HOLD, "ESTOP": colours.ESTOP}
     t_last = float(fa.t_s[-1]) if fa.t_s.size else 0.0
     for ax in axes:
         ax.grid(True, lw=0.3, alpha=0.5)
@@ -257,7 +262,7 @@ def _timeseries_figure(plt, r: Review):
         if v is not None and v.end_s is not None:
             ax.axvline(v.end_s, color="k", lw=0.8, ls="--")
         if v is not None and v.success_frame is not None:
-            ax.axvline(fa.t_s[v.success_frame], color="tab:green", lw=1.2)
+            ax.axvline(fa.t_s[v.success_frame], color=colours.SUCCESS, lw=1.2)
         for e in r.episodes:
             ax.axvspan(
                 e["start_s"],
@@ -267,5 +272,38 @@ def _timeseries_figure(plt, r: Review):
                 lw=0,
             )
     axes[0].set_title(f"{Path(r.file).name}: {_headline(r)}", fontsize=9)
-    fig.tight_layout()
+    fig.legend(
+        handles=_timeseries_key(r, spans),
+        loc="lower center",
+        ncol=4,
+        fontsize=7,
+        frameon=False,
+        title="lines and bands in every panel",
+        title_fontsize=7,
+    )
+    fig.tight_layout(rect=(0.0, 0.055, 1.0, 1.0))  # room for the key below the last panel
     return fig
+
+
+def _timeseries_key(r: Review, spans: dict[str, str]) -> list:
+    """The key of the time-series figure: the mission's start, end and success lines, the shaded band
+    around each group's mean error and the HOLD / ESTOP spans (those that occur)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    v = r.mission
+    key = [
+        Line2D([], [], color="k", lw=0.8, label="mission start"),
+        Line2D([], [], color="k", lw=0.8, ls="--", label="mission end"),
+    ]
+    if v is not None and v.success_frame is not None:
+        key.append(
+            Line2D(
+                [], [], color=colours.SUCCESS, lw=1.2, label=f"success: the frame it held on ({v.criterion})"
+            )
+        )
+    key.append(Patch(fc=_colour(0), alpha=0.15, label="shaded: group mean to its worst member"))
+    for state, colour in spans.items():
+        if any(e["state"] == state for e in r.episodes):
+            key.append(Patch(fc=colour, alpha=0.12, label=f"{state} episode of a robot"))
+    return key

@@ -103,7 +103,11 @@ def format_report(r: Review) -> str:
     for p in parts[1:]:
         add(f"          {p}")
     n_contacts = len(r.contact_events)
-    add(f"contacts  {n_contacts}" + ("" if n_contacts else " (no surface gap below 0 in any frame)"))
+    by_kind = ", ".join(f"{k.replace('_', '-')} {r.contacts.get(k, 0)}" for k in kinds)
+    add(
+        f"contacts  {n_contacts} in the mocap frames ({by_kind})"
+        + ("" if n_contacts else ": no surface gap below 0 in any frame")
+    )
     for e in r.contact_events[:12]:
         add(
             f"          {e['kind']:<14} {e['a']}-{e['b']} at {e['t_s']:.2f} s for {e['duration_s']:.2f} s, "
@@ -126,7 +130,7 @@ def format_report(r: Review) -> str:
         add(f"          never seen: {', '.join(m['bodies_never_seen'])}")
     add("")
     add(
-        "robots    id    group  path [m]  min gap robot/target/obstacle [m]  latency p50/p99 [ms]  "
+        "robots    id    group  path [m]  min gap robot/target/obstacle [m]  frame->cmd p50/p99  "
         "transport p99  states"
     )
     for rb in r.robots:
@@ -137,11 +141,12 @@ def format_report(r: Review) -> str:
         lats = f"{_f(lat.get('p50'), '.1f')}/{_f(lat.get('p99'), '.1f')}"
         add(
             f"          {rb['id']:<5} {rb['group'] or '-':<6} {rb['path_length_m']:>8.2f}  {gaps:<34} "
-            f"{lats:<21} {_f(tr.get('p99'), '.1f'):<14} {' '.join(rb['states'])}"
+            f"{lats:<19} {_f(tr.get('p99'), '.1f'):<14} {' '.join(rb['states'])}"
         )
     add(
-        "          latency: capture of the newest frame -> command received; transport: command sent -> received"
+        "          frame->cmd [ms]: capture of the newest mocap frame -> its command received by the recorder"
     )
+    add("          transport [ms]: the command's stamp at the agent -> received by the recorder")
     if r.episodes:
         add("episodes  " + (f"{len(r.episodes)} HOLD/ESTOP episodes"))
         for e in r.episodes[:12]:

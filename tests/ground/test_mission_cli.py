@@ -21,8 +21,10 @@ import pytest
 from ground.station import StationOptions
 from onboard.cli import main
 from tests.conftest import REPO_ROOT, wait_until
-from tests.ground.helpers import FakeAgent, Files, Hub, start_agent_process, wait_ready, write_files
+from tests.ground.helpers import FakeAgent, Files, start_agent_process, wait_ready, write_files
 from tests.ground.test_station import StateWatch, Station
+
+pytestmark = pytest.mark.slow
 
 IDS3 = ("r1", "r2", "r3")
 
@@ -37,13 +39,6 @@ def meca(*argv: str) -> tuple[int, str]:
 
 def mission_args(action: str, files: Files, *extra: str) -> list[str]:
     return ["mission", action, "--fleet", str(files.fleet), "--mission", str(files.mission), *extra]
-
-
-@pytest.fixture
-def hub():
-    h = Hub()
-    yield h
-    h.close()
 
 
 @pytest.fixture
@@ -171,7 +166,7 @@ def test_start_from_a_shell_is_taken_over_by_the_running_station(hub, fleet3, ag
 
 def test_status_with_nobody_there_reports_every_robot_lost(fleet3):
     rc, out = meca(*mission_args("status", fleet3, "--gather", "0.5"))
-    assert rc == 0
+    assert rc == 1  # as the help says: a robot is lost
     assert "no ground station heard" in out
     assert out.count("lost") == 3 and "never heard" in out
 
