@@ -49,6 +49,8 @@ safety:
   shield_buffer_m: 0.02     # clearance the shield keeps from other robots and obstacles
   shield_reaction_s: 0.06   # the base keeps its velocity this long after a setpoint (transport + motor lag),
                             # on top of the mocap frame's age: the shield looks that far ahead (not at targets)
+  shield_memory_s: 1.0      # a body the tracker lost stays in the shield at its last pose, grown by its top
+                            # speed times its age, this long; then the robot holds until it is seen again
 
 # Mission heartbeat from the ground station: an agent that hears none for timeout_s holds (zero velocity).
 heartbeat:

@@ -1,4 +1,4 @@
-"""The onboard agent: one process per robot turning the zenoh mocap stream into velocity commands (DESIGN 1, 3, 4).
+"""The onboard agent: one process per robot turning the zenoh mocap stream into velocity commands.
 
 Data path of each policy tick (10 Hz, the training step dt = 0.1 s, on the run's clock):
 
@@ -194,10 +194,30 @@ def _arrays(rows: list[tuple[float, float]]) -> np.ndarray:
 
 
 class FrameReader:
-    """Splits a MocapFrame into one robot's WorldView, with radii from the fleet and mission files."""
+    """Splits a MocapFrame into one robot's WorldView, with radii from the fleet and mission files.
+
+    The collision shield keeps what the tracker lost: a body marked invalid, or gone from the frame, stays a
+    neighbour at its last valid pose for `safety.shield_memory_s`, as a static disc grown by the body's top
+    speed times the time since it was seen (robots: their type's max_speed_mps; targets: the mission's
+    target_max_speed_mps; obstacles: 0). It is kept as an obstacle (full responsibility, no reciprocal
+    halving): a robot whose own body is lost holds, so it cannot be counted on to take its half. A moving body
+    lost for longer makes `read` refuse the frame, and the robot holds until the body is seen again; a static
+    one (top speed 0) is kept at its last pose. A mission obstacle that the frame lacks, or that the tracker
+    has never seen valid, stays at its mission position."""
 
     def __init__(self, robot: RobotConfig, fleet: FleetConfig, mission: MissionConfig) -> None:
         self.robot = robot
+        self._memory_s = mission.safety.shield_memory_s
+        self._top_speed = {"robot": {}, "target": {}, "obstacle": {}}
+        for r in fleet.robots:
+            self._top_speed["robot"][r.id] = self._top_speed["robot"][r.body] = r.max_speed_mps
+        self._default_top_speed = {
+            "robot": spec.ROBOT_MAX_SPEED_MPS,
+            "target": mission.target_max_speed_mps,
+            "obstacle": 0.0,
+        }
+        # body id -> (capture time [ns], position [m], radius [m], top speed [m/s]) of its last valid pose
+        self._last_seen: dict[str, tuple[int, tuple[float, float], float, float]] = {}
         self._radii = {"robot": {}, "target": {}, "obstacle": {}}
         for r in fleet.robots:
             self._radii["robot"][r.id] = self._radii["robot"][r.body] = r.radius_m
@@ -211,6 +231,7 @@ class FrameReader:
             "obstacle": spec.OBSTACLE_RADIUS_M,
         }
         self._mission_obstacles = tuple((o.id, o.position_m, o.radius_m) for o in mission.obstacles)
+        self._mission_obstacle_ids = frozenset(o.id for o in mission.obstacles)
 
     def find_ego(self, frame: MocapFrame) -> protocol.MocapBody | None:
         ego = frame.find(self.robot.id)
@@ -232,7 +253,9 @@ class FrameReader:
         vel: dict[str, list[tuple[float, float]]] = {"robot": [], "target": [], "obstacle": []}
         valid: dict[str, list[bool]] = {"robot": [], "target": [], "obstacle": []}
         nb_p, nb_v, nb_r, nb_k = [], [], [], []
-        seen_obstacles = set()
+        in_frame: set[str] = set()
+        valid_now: set[str] = {ego.id}
+        t_ns, last_seen = frame.t_ns, self._last_seen
         for b in frame.bodies:
             if b is ego:
                 continue
@@ -240,20 +263,49 @@ class FrameReader:
             pos[b.kind].append(b.position_m)
             vel[b.kind].append(v)
             valid[b.kind].append(b.valid)
-            if b.kind == "obstacle":
-                seen_obstacles.add(b.id)
+            in_frame.add(b.id)
+            radius = self._radii[b.kind].get(b.id, self._default_radius[b.kind])
             if b.valid:
                 nb_p.append(b.position_m)
                 nb_v.append(v)
-                nb_r.append(self._radii[b.kind].get(b.id, self._default_radius[b.kind]))
+                nb_r.append(radius)
                 nb_k.append(KIND_CODES[b.kind])
+                valid_now.add(b.id)
+                top = self._top_speed[b.kind].get(b.id, self._default_top_speed[b.kind])
+                last_seen[b.id] = (t_ns, b.position_m, radius, top)
+            elif b.id not in last_seen:  # invalid since this reader started: how old its pose is, is unknown
+                if b.kind != "obstacle":
+                    return None, (
+                        f"body {b.id!r} is marked invalid and has not been seen valid since this agent "
+                        "started: holding until it is"
+                    )
+                if b.id not in self._mission_obstacle_ids:  # a static body at the pose the frame repeats
+                    nb_p.append(b.position_m)
+                    nb_v.append(zero)
+                    nb_r.append(radius)
+                    nb_k.append(KIND_CODES["obstacle"])
         for oid, position, radius in self._mission_obstacles:
-            if oid not in seen_obstacles:  # static obstacles of the mission file that the frame lacks
+            if oid not in in_frame:  # static obstacles of the mission file that the frame lacks
                 pos["obstacle"].append(position)
                 valid["obstacle"].append(True)
+            if oid not in valid_now and oid not in last_seen:  # never tracked: its mission position
                 nb_p.append(position)
                 nb_v.append(zero)
                 nb_r.append(radius)
+                nb_k.append(KIND_CODES["obstacle"])
+        if len(valid_now) <= len(last_seen):  # a body seen before is lost now (invalid or gone)
+            for bid, (t_seen, p_seen, radius, top) in last_seen.items():
+                if bid in valid_now:
+                    continue
+                age_s = max(t_ns - t_seen, 0) * 1e-9
+                if age_s > self._memory_s and top > 0.0:  # a static body cannot have moved: kept
+                    return None, (
+                        f"body {bid!r} lost for {age_s:.1f} s, longer than safety.shield_memory_s "
+                        f"({self._memory_s:g} s): holding until it is seen again"
+                    )
+                nb_p.append(p_seen)
+                nb_v.append(zero)
+                nb_r.append(radius + top * age_s)
                 nb_k.append(KIND_CODES["obstacle"])
         neighbors = Neighbors(nb_p, nb_v, nb_r, nb_k)
         view = WorldView(

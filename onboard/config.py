@@ -105,6 +105,9 @@ class SafetyConfig:
     shield_buffer_m: float = checked(Num(0.0, 1.0), 0.02)  # clearance the shield keeps between discs [m]
     # time the base keeps its velocity after a setpoint, on top of the frame's age (transport + motor lag)
     shield_reaction_s: float = checked(Num(0.0, 1.0), 0.06)
+    # how long the shield keeps a body the tracker lost (invalid or missing) at its last pose, grown by its
+    # top speed times its age; beyond it the robot holds until the body is seen again (onboard.agent)
+    shield_memory_s: float = checked(Num(0.0, 10.0), 1.0)
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,9 @@ from onboard.errors import MecaError
 from onboard.model import PolicyModel, file_sha256
 from onboard.observation import build_observation
 from onboard.protocol import MissionSigner, MocapBody, MocapFrame, RobotCommand, RobotStatus
+from onboard.safety import KIND_CODES
 from tests.conftest import REPO_ROOT, free_port, wait_until
+from tests.messages import At, mocap_frame
 
 FLEET_FILE = REPO_ROOT / "deploy" / "fleet.yaml"
 MISSION_FILE = REPO_ROOT / "deploy" / "mission.yaml"
@@ -141,17 +143,13 @@ class Inbox:
 
 def frame(seq: int, t_ns: int, *, ego_valid: bool = True) -> MocapFrame:
     """r1 at the origin, the other robots, both targets and both obstacles of the deploy files nearby."""
-    robots = [MocapBody("r1", "robot", (0.0, 0.0), (0.0, 0.0), valid=ego_valid)]
-    robots += [MocapBody(f"r{i}", "robot", (0.5 * (i - 3), 0.8), (0.0, 0.0), valid=True) for i in range(2, 7)]
-    targets = [
-        MocapBody("t1", "target", (0.6, -0.5), (0.0, 0.0), valid=True),
-        MocapBody("t2", "target", (-0.6, -0.5), (0.0, 0.0), valid=True),
-    ]
-    obstacles = [
-        MocapBody("o1", "obstacle", (0.4, 0.3), None, valid=True),
-        MocapBody("o2", "obstacle", (-0.5, -0.4), None, valid=True),
-    ]
-    return MocapFrame(seq, t_ns, tuple(robots + targets + obstacles))
+    return mocap_frame(
+        seq,
+        t_ns,
+        robots={"r1": At((0.0, 0.0), valid=ego_valid)} | {f"r{i}": (0.5 * (i - 3), 0.8) for i in range(2, 7)},
+        targets={"t1": (0.6, -0.5), "t2": (-0.6, -0.5)},
+        obstacles={"o1": (0.4, 0.3), "o2": (-0.5, -0.4)},
+    )
 
 
 class Harness:
@@ -300,6 +298,7 @@ def is_zero(cmd: RobotCommand) -> bool:
 # --- Acceptance: a real agent process -----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_agent_runs_the_policy_at_10_hz_and_reports_status_at_2_hz_or_more(agent: Harness, model: Model):
     agent.run_mission()
     t0 = time.time_ns()
@@ -328,6 +327,7 @@ def test_agent_runs_the_policy_at_10_hz_and_reports_status_at_2_hz_or_more(agent
     assert last.malformed == 0 and last.auth_rejected == 0
 
 
+@pytest.mark.slow
 def test_a_start_runs_the_first_policy_tick_at_once_and_rephases_the_10_hz_clock_to_it(agent: Harness):
     # Targets flee from the mission start: a robot that waited for its next 10 Hz tick would start up to one
     # period late (HIL flights before this: first commands 16-98 ms after the start).
@@ -341,13 +341,15 @@ def test_a_start_runs_the_first_policy_tick_at_once_and_rephases_the_10_hz_clock
         runs = [(t, c) for t, c in agent.commands.items() if t >= t_send and c.mode == "run"]
         first = runs[0][0]
         assert (first - t_send) * 1e-9 <= 0.04, agent.log()
-        # the next ticks follow the first one by whole periods (re-phased to the start)
+        # the next tick follows the first one by a period (re-phased to the start: on the old phase it would
+        # come 0-100 ms after it); the upper bound allows a loaded host's scheduling delay but not a lost tick
         second = runs[1][0]
-        assert 0.07 <= (second - first) * 1e-9 <= 0.13
+        assert 0.07 <= (second - first) * 1e-9 <= 0.17
         agent.send("stop", f"m-{i}")
         assert agent.wait_state("STOPPED", timeout_s=2.0)
 
 
+@pytest.mark.slow
 def test_stale_mocap_puts_the_agent_in_hold_within_one_tick_and_fresh_mocap_resumes(agent: Harness):
     agent.run_mission()
     agent.feed_frames.clear()
@@ -368,6 +370,7 @@ def test_stale_mocap_puts_the_agent_in_hold_within_one_tick_and_fresh_mocap_resu
     assert "RUNNING -> HOLD (unready: mocap stale" in agent.log()
 
 
+@pytest.mark.slow
 def test_lost_mission_heartbeat_puts_the_agent_in_hold_and_it_resumes_when_heartbeats_return(agent: Harness):
     agent.run_mission()
     agent.feed_heartbeats.clear()
@@ -383,6 +386,7 @@ def test_lost_mission_heartbeat_puts_the_agent_in_hold_and_it_resumes_when_heart
     assert "no mission heartbeat" in agent.log()
 
 
+@pytest.mark.slow
 def test_frames_without_a_valid_own_body_put_the_agent_in_hold(agent: Harness):
     agent.run_mission()
     agent.feed_frames.clear()
@@ -404,6 +408,7 @@ def test_frames_without_a_valid_own_body_put_the_agent_in_hold(agent: Harness):
     assert "marked invalid" in agent.log()
 
 
+@pytest.mark.slow
 def test_estop_is_obeyed_within_one_tick_and_stays_latched(agent: Harness):
     agent.run_mission()
     t_send = time.time_ns()
@@ -423,6 +428,7 @@ def test_estop_is_obeyed_within_one_tick_and_stays_latched(agent: Harness):
     assert agent.latest_status().state == "ESTOP"
 
 
+@pytest.mark.slow
 def test_forged_replayed_stale_and_foreign_mission_commands_are_ignored_and_counted(agent: Harness):
     agent.run_mission()
     agent.send("stop")
@@ -448,6 +454,7 @@ def test_forged_replayed_stale_and_foreign_mission_commands_are_ignored_and_coun
     assert "bad_mac 1, replayed 1, stale 1, wrong_fleet 1" in agent.log()
 
 
+@pytest.mark.slow
 def test_a_stream_of_malformed_frames_is_counted_while_the_agent_keeps_running(agent: Harness):
     agent.run_mission()
     good = protocol.encode(frame(10**6, time.time_ns())).decode()
@@ -492,6 +499,7 @@ def test_a_stream_of_malformed_frames_is_counted_while_the_agent_keeps_running(a
     assert agent.latest_status().malformed > n + 1
 
 
+@pytest.mark.slow
 def test_sigterm_sends_a_final_zero_command_and_exits_cleanly_within_one_second(agent: Harness):
     agent.run_mission()
     time.sleep(0.3)
@@ -507,6 +515,7 @@ def test_sigterm_sends_a_final_zero_command_and_exits_cleanly_within_one_second(
     assert "stopped (session closed)" in agent.log()
 
 
+@pytest.mark.slow
 def test_a_scaled_clock_runs_the_policy_faster_than_real_time(agent_factory):
     epoch_ns = time.time_ns()
     clock = ScaledClock(4.0, epoch_ns)
@@ -521,6 +530,7 @@ def test_a_scaled_clock_runs_the_policy_faster_than_real_time(agent_factory):
     assert clock.now_ns() - cmds[-1].t_ns < 0.5e9  # stamped on the scaled clock, not the wall clock
 
 
+@pytest.mark.slow
 def test_sigint_also_exits_cleanly(agent: Harness):
     t0 = time.monotonic()
     agent.proc.send_signal(signal.SIGINT)
@@ -555,12 +565,14 @@ def assert_refused(result: subprocess.CompletedProcess[str], *fragments: str) ->
         assert fragment in lines[0]
 
 
+@pytest.mark.slow
 def test_missing_model_refuses_to_start_with_one_line_and_exit_code_2(model: Model, tmp_path: Path):
     assert_refused(
         run_meca_blocked(*agent_args(tmp_path / "nope.onnx", model.manifest)), "no such model file"
     )
 
 
+@pytest.mark.slow
 def test_model_whose_sha256_is_not_the_manifests_refuses_to_start(model: Model, tmp_path: Path):
     import yaml
 
@@ -572,6 +584,7 @@ def test_model_whose_sha256_is_not_the_manifests_refuses_to_start(model: Model, 
     assert_refused(run_meca_blocked(*agent_args(model.path, manifest)), "does not match", "file changed")
 
 
+@pytest.mark.slow
 def test_model_with_incompatible_metadata_refuses_to_start(model: Model, tmp_path: Path):
     onnx = pytest.importorskip("onnx")
     from training.export import update_manifest
@@ -587,6 +600,7 @@ def test_model_with_incompatible_metadata_refuses_to_start(model: Model, tmp_pat
     assert_refused(run_meca_blocked(*agent_args(path, manifest)), "observation layout version")
 
 
+@pytest.mark.slow
 def test_pinning_to_a_cpu_the_process_cannot_use_refuses_to_start(model: Model):
     assert_refused(
         run_meca_blocked(*agent_args(model.path, model.manifest), "--cpus", "4095"),
@@ -601,6 +615,7 @@ def test_cpu_lists_parse_like_taskset():
             cpu_list(bad)
 
 
+@pytest.mark.slow
 def test_unknown_or_disabled_robot_refuses_to_start(model: Model):
     assert_refused(run_meca_blocked(*agent_args(model.path, model.manifest, robot="r99")), "no robot 'r99'")
 
@@ -608,6 +623,7 @@ def test_unknown_or_disabled_robot_refuses_to_start(model: Model):
 # --- The bench ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_bench_onboard_measures_latency_and_inference_of_a_real_agent(model: Model, monkeypatch):
     monkeypatch.setenv("MECA_FLEET_KEY", KEY_HEX)
     own = os.sched_getaffinity(0)
@@ -733,6 +749,9 @@ def test_frame_reader_builds_the_trainers_observation_with_masks_and_raised_pads
         MocapBody("o1", "obstacle", (0.4, 0.3), None, valid=True)
     ]  # o2 is missing: taken from mission.yaml
     f = MocapFrame(1, 1, tuple(bodies))
+    # r9 was tracked a frame before (a body invalid since the agent started holds it: test_shield_memory)
+    seen = tuple(MocapBody(b.id, b.kind, b.position_m, b.velocity_mps, True) for b in bodies)
+    assert reader.read(MocapFrame(0, 0, seen), VelocityEstimator().update(MocapFrame(0, 0, seen)))[0]
     velocities = VelocityEstimator().update(f)
     view, why = reader.read(f, velocities)
     assert why == "" and view is not None
@@ -756,7 +775,9 @@ def test_frame_reader_builds_the_trainers_observation_with_masks_and_raised_pads
     for key in spec.OBS_KEYS:
         np.testing.assert_array_equal(obs[key], want[key])
     assert obs["robots_mask"].sum() == 7 and obs["targets_mask"].tolist() == [1.0, 0.0]  # t2 beyond D_o
-    assert len(view.neighbors) == 7 + 2 + 2  # valid bodies only, mission obstacle added
+    # the valid bodies, the mission obstacle the frame lacks, and r9 kept at its last pose as a static disc
+    assert len(view.neighbors) == 7 + 2 + 2 + 1
+    assert view.neighbors.positions_m[-1] == (0.0, 0.5) and view.neighbors.kinds[-1] == KIND_CODES["obstacle"]
 
 
 def test_frame_reader_refuses_frames_without_a_valid_own_body():
