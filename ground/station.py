@@ -45,7 +45,7 @@ from ground.monitor import REFRESH_HZ, ChangePrinter, LiveView, StationView, Vie
 from ground.roster import FleetWatch, RobotHealth, Roster
 from onboard import keys
 from onboard.clock import Clock
-from onboard.errors import ConfigError, MecaError
+from onboard.errors import ConfigError
 from onboard.protocol import MissionSigner, MissionState, MissionVerifier, WireError, encode
 
 if TYPE_CHECKING:
@@ -106,14 +106,8 @@ def recording_metadata(fleet: FleetConfig, mission: MissionConfig, source: str, 
 
 
 def recorder_class() -> Any:
-    try:
-        from ground.recorder import FlightRecorder
-    except ModuleNotFoundError as exc:
-        if exc.name not in ("ground.recorder", "mcap"):
-            raise
-        raise MecaError(
-            f"--record needs the flight recorder (ground/recorder.py and the mcap package): {exc}"
-        ) from None
+    from ground.recorder import FlightRecorder  # without the ground extra: onboard.cli names it
+
     return FlightRecorder
 
 

@@ -1,7 +1,9 @@
 """The `meca` command: one argparse entry point whose subcommands live in each package's `commands` module.
 
 Each `commands` module only builds parsers at import time (stdlib only) and imports its heavy dependencies
-inside the handler, so `meca --help` and `meca onboard` work with only the `onboard` extra installed.
+inside the handler, so `meca --help` and `meca onboard` work with only the `onboard` extra installed. A
+command that needs another extra fails with a ModuleNotFoundError while it runs; `main` turns one for a module
+of an extra (onboard.extras) into one line naming the extra and its pip command, and exit code 2.
 """
 
 from __future__ import annotations
@@ -11,10 +13,12 @@ import importlib
 import sys
 
 from onboard.errors import MecaError
+from onboard.extras import extra_for, missing_extra_message, missing_for_children
 
 # Modules that contribute subcommands, in the order they appear in `meca --help`.
 COMMAND_MODULES = (
     "onboard.commands",
+    "onboard.init_lab",
     "sim.commands",
     "sim.study_commands",
     "training.commands",
@@ -60,16 +64,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def command_prog(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
+    """The full name of the command that args selects, e.g. 'meca log review'."""
+    while True:
+        subs = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        name = None if subs is None else getattr(args, subs.dest, None)
+        if subs is None or name not in subs.choices:
+            return parser.prog
+        parser = subs.choices[name]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    command = command_prog(parser, args)
+    missing = missing_for_children(command)
+    if missing:
+        print(missing_extra_message(command, missing), file=sys.stderr)
+        return 2
     try:
         rc = args.func(args)
     except MecaError as exc:
         print(f"meca: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        found = extra_for(exc)
+        if found is None:  # one of our modules, or one no extra provides: a bug, keep the traceback
+            raise
+        print(missing_extra_message(command, [found]), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("meca: interrupted", file=sys.stderr)

@@ -136,7 +136,7 @@ class MissionConfig:
     # the simulated targets' escape dynamics (onboard.targets): an alias or a preset name; real targets ignore it
     target_escape: str = checked(Str(), DEFAULT_TARGETS)
     time_limit_s: float = checked(Num(0.0, 3600.0, lo_open=True), 5.0)  # T_max = 50 steps of 0.1 s
-    success: str = checked(Str(choices=("paper", "strict")), "paper")  # success criterion (DESIGN section 5)
+    success: str = checked(Str(choices=("paper", "strict")), "paper")  # success criterion (sim.task)
     mocap_rate_hz: float = checked(Num(50.0, 360.0), 100.0)  # mocap frames per second
     policy_rate_hz: float = checked(
         Num(POLICY_RATE_HZ, POLICY_RATE_HZ, desc=f"{POLICY_RATE_HZ:g} (the policy's training step is 0.1 s)"),
@@ -163,11 +163,20 @@ class MissionConfig:
         return tuple(o.id for o in self.obstacles)
 
 
+def _read_config(path: str | os.PathLike[str], option: str) -> Any:
+    """read_yaml, with a missing file reported with the two ways to name one (e.g. outside the checkout)."""
+    if not os.path.exists(path):
+        raise ConfigError(
+            f"{path}: file not found (pass {option} PATH, or write a lab's config folder with `meca init DIR`)"
+        )
+    return read_yaml(path)
+
+
 def load_mission(path: str | os.PathLike[str]) -> MissionConfig:
     """Read and validate a mission file (deploy/mission.yaml); raises ConfigError naming the file and key."""
     ctx = context_of(path)
     cfg: MissionConfig = Record(MissionConfig).parse(
-        top_mapping(read_yaml(path), ctx), ctx, "", source=Path(path)
+        top_mapping(_read_config(path, "--mission"), ctx), ctx, "", source=Path(path)
     )
     ids = unique(cfg.targets, "id", "targets", ctx)
     unique(cfg.obstacles, "id", "obstacles", ctx, taken=ids)
@@ -329,7 +338,7 @@ def _resolve_robot(i: int, own: dict[str, Any], raw: dict[str, Any], ctx: Ctx) -
 def load_fleet(path: str | os.PathLike[str]) -> FleetConfig:
     """Read and validate a fleet file (deploy/fleet.yaml); raises ConfigError naming the file and key."""
     ctx = context_of(path)
-    raw = _FLEET.parse(top_mapping(read_yaml(path), ctx), ctx, "")
+    raw = _FLEET.parse(top_mapping(_read_config(path, "--fleet"), ctx), ctx, "")
     robots = tuple(_resolve_robot(i, own, raw, ctx) for i, own in enumerate(raw["robots"]))
     unique(robots, "id", "robots", ctx)
     unique(robots, "body", "robots", ctx)

@@ -84,7 +84,10 @@ def test_broken_mission_prints_one_line_and_exits_2(tmp_path):
 
 def test_outside_the_repository_the_default_files_are_reported_missing(tmp_path):
     line = _one_line_error(_meca("config", "check", cwd=tmp_path))
-    assert line.startswith("meca: error: deploy/fleet.yaml: file not found (run from the repository root")
+    assert line == (
+        "meca: error: deploy/fleet.yaml: file not found "
+        "(pass --fleet PATH, or write a lab's config folder with `meca init DIR`)"
+    )
 
 
 def test_a_zenoh_config_that_zenoh_rejects_is_reported_with_its_key(tmp_path):

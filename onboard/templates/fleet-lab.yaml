@@ -1,0 +1,43 @@
+# Example fleet for a lab network: a zenoh router on the ground station, robots as clients.
+# Start the router first (zenohd -c deploy/zenoh/router-ground.json5, or any Python process that opens a
+# session with that file), then the ground processes, then the robots. For TLS with access control, point
+# the roles at the *-tls.json5 variants and give each robot its certificate (see those files).
+# Relative paths are relative to this file's folder.
+fileversion: 1
+fleet: lab
+backend: real
+
+# No key file: every host exports the lab's secret key, e.g. MECA_FLEET_KEY=$(grep -v '#' /secure/fleet.key).
+auth:
+  key_file: null
+  key_env: MECA_FLEET_KEY
+
+zenoh:
+  ground: zenoh/client-ground.json5
+  robot: zenoh/client-robot.json5
+  plant: zenoh/client-ground.json5
+
+all:
+  type: omni_base
+  enabled: true
+
+robot_types:
+  omni_base:
+    radius_m: 0.05
+    max_speed_mps: 1.0
+    max_accel_mps2: 8.0
+  # A slower base, as an example of a second type.
+  omni_base_slow:
+    radius_m: 0.06
+    max_speed_mps: 0.6
+    max_accel_mps2: 4.0
+
+robots:
+  - {id: r1, body: meca_r1}
+  - {id: r2, body: meca_r2}
+  - {id: r3, body: meca_r3}
+  - {id: r4, body: meca_r4}
+  - {id: r5, body: meca_r5, type: omni_base_slow}
+  - {id: r6, body: meca_r6}
+  # A spare, kept in the file but not flown.
+  - {id: r7, body: meca_r7, enabled: false}
