@@ -7,11 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-import numpy as np
-
 from sim.evaluate import evaluate, failure_kind
+
+pytestmark = pytest.mark.slow  # real meca processes, several seconds each
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -107,7 +108,9 @@ def test_eval_refuses_an_unknown_preset_or_a_bad_parameter_in_one_line():
 
 
 def test_eval_warns_when_a_model_was_trained_on_another_preset():
-    model = "training/models/meca_rg_ppo/model.onnx"  # exported before the presets: trained on mpe-f5's dynamics
+    model = (
+        "training/models/meca_rg_ppo/model.onnx"  # exported before the presets: trained on mpe-f5's dynamics
+    )
     args = ("eval", "--policy", model, "--speeds", "0", "--episodes", "4", "--seeds", "1", "--json")
     other = _meca(*args, "--targets", "calibrated")
     assert other.returncode == 0, other.stderr
