@@ -4,25 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 from onboard.commands import DEFAULT_FLEET, DEFAULT_MISSION, add_fleet_mission_args
+from tests.cli import meca as _meca
 
 ROOT = Path(__file__).resolve().parents[2]
 FLEET = ROOT / "deploy" / "fleet.yaml"
-
-
-def _meca(*args: str, cwd: Path = ROOT, env_key: str | None = None) -> subprocess.CompletedProcess[str]:
-    env = {k: v for k, v in os.environ.items() if k != "MECA_FLEET_KEY"}
-    if env_key is not None:
-        env["MECA_FLEET_KEY"] = env_key
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    return subprocess.run(
-        [sys.executable, "-m", "onboard", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=60
-    )
 
 
 def test_config_check_accepts_the_shipped_files():

@@ -4,29 +4,18 @@ from __future__ import annotations
 
 import fnmatch
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from onboard.init_lab import KEY_FILE, lab_files
+from tests.cli import meca as _meca
 
 ROOT = Path(__file__).resolve().parents[2]
 TEMPLATES = ROOT / "onboard" / "templates"
 DEPLOY = ROOT / "deploy"
 KEY_HEX = "3c" * 32
-
-
-def _meca(*args: str, cwd: Path, env_key: str | None = None) -> subprocess.CompletedProcess[str]:
-    env = {k: v for k, v in os.environ.items() if k != "MECA_FLEET_KEY"}
-    if env_key is not None:
-        env["MECA_FLEET_KEY"] = env_key
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    return subprocess.run(
-        [sys.executable, "-m", "onboard", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=60
-    )
 
 
 def _one_line_error(result: subprocess.CompletedProcess[str]) -> str:
