@@ -11,7 +11,8 @@
 
 It declares the liveliness token keys.alive(fleet, "ground", "station"). SIGINT / SIGTERM end it cleanly: the
 bridge stops, the recorder finishes its file, the session closes. With --start it arms a mission at once;
-with --once it exits when that mission has ended (exit code 0 on success, 1 otherwise).
+with --once it exits END_LINGER_S after that mission has ended (exit code 0 on success, 1 otherwise), so
+the flight log holds the robots' answer to the end.
 
 The operator's commands (`operator_command`) open their own session, sign with their own sender id
 (`cli-<pid>`, seq from the clock as every signer does), and read the roster the same way the station does.
@@ -57,6 +58,9 @@ if TYPE_CHECKING:
 GROUND_ROLE = "ground"
 STATION_ID = "station"
 LOOP_S = 0.01  # main loop period [s, clock time]
+# With --once, how long the station keeps recording after its mission ended [s, clock time]: the robots'
+# answer to the end (their stop or e-stop commands, a period or two later) belongs in the flight log.
+END_LINGER_S = 0.3
 ROBOT_CONFIRM = {
     "start": ("ARMED", "RUNNING", "HOLD"),
     "stop": ("STOPPED", "IDLE", "ESTOP"),
@@ -257,6 +261,7 @@ class GroundStation:
         health: dict[str, str] = {}
         annotation: tuple | None = None
         source_end_logged = False
+        ended_ns: int | None = None  # clock time the --once mission was seen ended
         while not self.clock.wait(stop, LOOP_S):
             now = self.clock.now_ns()
             watch.pump()
@@ -281,7 +286,10 @@ class GroundStation:
                 source_end_logged = True
                 self._on_event("warning", f"mocap source {source.name} has no more frames", False)
             if self.options.once and control.state in TERMINAL and control.settled:
-                return 0 if control.state == "SUCCEEDED" else 1
+                if ended_ns is None:
+                    ended_ns = now
+                elif now - ended_ns >= END_LINGER_S * 1e9:
+                    return 0 if control.state == "SUCCEEDED" else 1
         return 0
 
     def _follow_commands(self, control: MissionControl) -> None:
