@@ -20,8 +20,6 @@ import pytest
 from onboard import cli
 from onboard.extras import EXTRA_OF_MODULE, extra_for, install_command, missing_extra_message
 
-pytestmark = pytest.mark.slow  # real meca processes, several seconds each
-
 ROOT = Path(__file__).resolve().parents[2]
 # What `pip install '.[onboard]'` leaves out (mcap brings zstandard and lz4).
 BLOCKED = ("scipy", "pymunk", "mcap", "zstandard", "lz4", "matplotlib", "rich", "torch", "onnx")
@@ -121,6 +119,7 @@ def _leaf_commands(parser: argparse.ArgumentParser, words: tuple[str, ...] = ())
     return set().union(*(_leaf_commands(p, (*words, name)) for name, p in subs[0].choices.items()))
 
 
+@pytest.mark.slow  # real meca processes
 def test_the_blocker_hides_the_other_extras_and_nothing_of_the_onboard_extra(onboard_only):
     probe = "import importlib, sys\n" + "".join(
         f"try:\n    importlib.import_module({m!r}); print({m!r}, 'imported')\n"
@@ -141,6 +140,7 @@ def test_every_command_is_listed_here():
     assert _leaf_commands(cli.build_parser()) == needs | runs | ONBOARD_ONLY
 
 
+@pytest.mark.slow  # real meca processes
 @pytest.mark.parametrize(
     ("words", "args", "extras"), NEEDS_EXTRA, ids=[" ".join(w) for w, _, _ in NEEDS_EXTRA]
 )
@@ -159,6 +159,7 @@ def test_a_command_without_its_extra_prints_one_line_naming_it(onboard_only, tmp
         assert module in BLOCKED and EXTRA_OF_MODULE[module] in extras.split(","), lines[0]
 
 
+@pytest.mark.slow  # real meca processes
 def test_onboard_commands_work_without_the_other_extras(onboard_only, tmp_path):
     assert _meca(onboard_only, "--help").returncode == 0
     for words in sorted(ONBOARD_ONLY):
@@ -176,6 +177,7 @@ def test_onboard_commands_work_without_the_other_extras(onboard_only, tmp_path):
     assert (lab / "fleet.yaml").is_file()
 
 
+@pytest.mark.slow  # real meca processes
 @pytest.mark.parametrize(
     ("words", "args"), RUN_WITHOUT_EXTRAS, ids=[" ".join(w) for w, _ in RUN_WITHOUT_EXTRAS]
 )

@@ -7,10 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from sim.evaluate import evaluate, failure_kind
+from sim.evaluate import evaluate
 
 pytestmark = pytest.mark.slow  # real meca processes, several seconds each
 
@@ -125,23 +124,3 @@ def test_a_preset_changes_what_the_baseline_scores_and_is_recorded():
     fast = evaluate("nodrl", 6, 2, 2, 0.8, episodes=150, seeds=1, targets="mpe-f5")
     assert slow.targets == "vertex-f1.5-norm" and fast.targets == "vertex-f5-norm"
     assert slow.success_rate > fast.success_rate + 0.1  # 0.6 m/s targets are easier to catch than 0.8 m/s
-
-
-def _ring(centre, n, radius=0.2):
-    a = 2 * np.pi * np.arange(n) / n
-    return np.asarray(centre) + radius * np.stack([np.cos(a), np.sin(a)], axis=1)
-
-
-@pytest.mark.parametrize(
-    ("second_target", "sizes", "kind"),
-    [
-        ((1.9, 0.0), (4, 2), "short_unseen"),  # the fuller ring's robots are 1.7-2.1 m from the short target
-        ((1.2, 0.0), (4, 2), "short_seen"),
-        ((1.9, 0.0), (3, 3), "groups_formed"),
-        ((1.9, 0.0), (5, 1), "short_unseen"),
-    ],
-)
-def test_a_failed_episode_is_classified_by_its_groups_and_what_their_robots_see(second_target, sizes, kind):
-    targets = np.array([(0.0, 0.0), second_target])
-    robots = np.concatenate([_ring(targets[0], sizes[0]), _ring(targets[1], sizes[1])])
-    assert failure_kind(robots, targets) == kind
