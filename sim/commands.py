@@ -158,7 +158,8 @@ def register(sub, fmt) -> None:
             "127.0.0.1. Reports the success rate (paper and strict criteria), mission length, and from the\n"
             "plant's truth: contacts by kind, minimum separations and the command age on arrival at the\n"
             "plant, with a hint when the plant fell behind real time. Faults come from a YAML file (see\n"
-            "sim/faults.py)."
+            "sim/faults.py). Exit code 0; 1 when a mission erred (a process crashed or hung, no verdict) or\n"
+            "the success rate is below --min-success; 2 for a bad argument or config."
         ),
         epilog="examples:\n  meca hil --missions 5 --seed 1\n"
         "  meca hil --missions 1 --faults deploy/faults/estop.yaml --json",
@@ -166,6 +167,13 @@ def register(sub, fmt) -> None:
     add_hil_args(h)
     h.add_argument("--missions", type=_positive, default=3, help="missions to fly (default 3)")
     h.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    h.add_argument(
+        "--min-success",
+        type=_fraction,
+        default=0.0,
+        metavar="F",
+        help="exit 1 when the paper-criterion success rate is below F, in [0, 1] (default 0: only errors fail)",
+    )
     h.set_defaults(func=_hil)
 
     d = sub.add_parser(
@@ -560,7 +568,35 @@ def _hil(args) -> int:
         print(json.dumps(summary))
     else:
         _print_summary(summary)
-    return 0
+    return _hil_exit_code(summary, args.min_success)
+
+
+def _hil_exit_code(summary: dict, min_success: float) -> int:
+    """0, or 1 with a line saying why: a mission erred (a process crashed or hung, no verdict) or the success
+    rate is below min_success. So a CI job running `meca hil` can fail."""
+    erred = [m for m in summary["per_mission"] if m.get("error")]
+    why = []
+    if erred:
+        first = erred[0]
+        n, total = len(erred), summary["missions"]
+        why.append(f"{n} of {total} missions erred (mission {first['index'] + 1}: {first['error']})")
+    if summary["success_rate"] < min_success:
+        why.append(
+            f"success {100 * summary['success_rate']:.1f}% is below --min-success {100 * min_success:g}%"
+        )
+    for line in why:
+        print(f"meca hil: {line}", file=sys.stderr)
+    return 1 if why else 0
+
+
+def _fraction(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= x <= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return x
 
 
 def _print_summary(s: dict, prog: str = "meca hil") -> None:

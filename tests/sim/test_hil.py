@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -112,3 +113,24 @@ def test_sigterm_to_meca_hil_ends_every_child(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err[-3000:]  # the CLI's code for an interrupted command
     assert not _leftovers(tmp_path), "child processes outlived meca hil"
+
+
+def test_meca_hil_exits_1_below_min_success_and_refuses_a_bad_bound_before_starting(tmp_path):
+    estop = REPO / "deploy" / "faults" / "estop.yaml"  # the e-stop aborts the mission: success 0%
+    args = ["--missions", "1", "--seed", "3", "--faults", str(estop)]
+    proc = _start_hil(tmp_path / "run", *args, "--min-success", "0.5")
+    out, err = proc.communicate(timeout=240)
+    assert proc.returncode == 1, err[-3000:]
+    assert json.loads(out)["success_rate"] == 0.0  # the summary is still printed
+    assert err.strip().splitlines()[-1] == "meca hil: success 0.0% is below --min-success 50%"
+    assert not _leftovers(tmp_path / "run"), "child processes outlived meca hil"
+    for bad in ("nan", "-0.1", "1.5", "x"):
+        refused = subprocess.run(
+            [sys.executable, "-m", "onboard", "hil", "--out", str(tmp_path / bad), "--min-success", bad],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert refused.returncode == 2 and "--min-success" in refused.stderr, refused.stderr
+        assert not (tmp_path / bad).exists()  # refused before anything was created
