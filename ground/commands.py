@@ -199,7 +199,7 @@ def _ground(args: argparse.Namespace) -> int:
     from onboard.config import fleet_key
 
     fleet, mission = load_fleet_mission(args)
-    key = fleet_key(fleet)
+    key = fleet_key(fleet, allow_dev=args.dev)
     source = args.source or ("sim" if fleet.backend == "sim" else "motioncapture")
     if source == "replay" and args.replay is None:
         from onboard.errors import ConfigError
@@ -241,7 +241,7 @@ def _mission(args: argparse.Namespace) -> int:
         # mission file must never keep an e-stop from going out.
         mission = load_mission(args.mission)
         check_compatible(fleet, mission)
-    key = None if args.action == "status" else fleet_key(fleet)
+    key = None if args.action == "status" else fleet_key(fleet, allow_dev=args.dev)
     clock = clock_from_env()
     with _open(args, fleet.zenoh.ground) as zs:
         text = io.StringIO()

@@ -100,6 +100,7 @@ class AgentOptions:
     epoch_ns: int | None = None  # MECA_EPOCH_NS, else now (only for a scaled clock)
     tick_on_frame: bool = False  # run a tick per new frame (bench, lockstep sims) instead of at 10 Hz
     cpus: tuple[int, ...] | None = None  # pin the agent and the threads it starts to these CPUs (None: any)
+    allow_dev_key: bool = False  # accept the public demo key under backend: real (`--dev`)
     status_period_s: float = STATUS_PERIOD_S
     latency_window: int = LATENCY_WINDOW
 
@@ -347,7 +348,7 @@ class Agent:
         self.robot = self.fleet.robot(options.robot_id)
         if not self.robot.enabled:
             raise ConfigError(f"{self.fleet.source}: robot {self.robot.id!r} is disabled (enabled: false)")
-        key = fleet_key(self.fleet)
+        key = fleet_key(self.fleet, allow_dev=options.allow_dev_key)
         model_path = options.model_path or self.mission.model
         manifest = options.manifest_path or self.mission.model.parent / "manifest.yaml"
         self.model = PolicyModel(model_path, manifest)

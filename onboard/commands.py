@@ -39,6 +39,12 @@ def add_fleet_mission_args(
             metavar="PATH",
             help="fleet file: robots, backend, fleet key, zenoh configs (default: %(default)s)",
         )
+        parser.add_argument(
+            "--dev",
+            action="store_true",
+            help="accept the repository's public demo key under backend: real (refused without it: anyone "
+            "with the repository can sign with that key)",
+        )
     if mission:
         parser.add_argument(
             "--mission",
@@ -224,6 +230,7 @@ def _onboard(args: argparse.Namespace) -> int:
             epoch_ns=args.epoch_ns,
             tick_on_frame=args.tick_on_frame,
             cpus=args.cpus,
+            allow_dev_key=args.dev,
         )
     )
 
@@ -351,18 +358,18 @@ def _table(rows: list[dict[str, Any]], columns: tuple[str, ...]) -> str:
 
 
 def _config_check(args: argparse.Namespace) -> int:
-    from onboard.config import fleet_key, fleet_key_source, to_dict
+    from onboard.config import fleet_key, fleet_key_source, is_dev_key, to_dict
 
     fleet, mission = load_fleet_mission(args)
-    key = fleet_key(fleet)
+    key = fleet_key(fleet, allow_dev=args.dev)
     from_file = fleet_key_source(fleet).startswith("file ")
     key_note: dict[str, Any] = {
         "source": f"file {_display_path(fleet.auth.key_file)}" if from_file else f"env {fleet.auth.key_env}",
         "bytes": len(key),
         "sha256_prefix": hashlib.sha256(key).hexdigest()[:12],
     }
-    if from_file and fleet.auth.key_file.name == "dev.key":
-        key_note["warning"] = "the public demo key: a lab replaces it (see the comment in the key file)"
+    if is_dev_key(key):  # by its content, whatever file or variable holds it
+        key_note["warning"] = "the public demo key: a lab replaces it (docs/deploy.md)"
     zenoh_files = _check_zenoh_configs(fleet)
     derived = {
         "enabled_robots": [r.id for r in fleet.enabled_robots],

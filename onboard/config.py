@@ -13,6 +13,7 @@ the configuration.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import re
 from collections.abc import Callable
@@ -389,21 +390,42 @@ def fleet_key_source(cfg: FleetConfig) -> str:
     return f"file {cfg.auth.key_file}"
 
 
-def fleet_key(cfg: FleetConfig) -> bytes:
+# sha256 of the public demo key (deploy/keys/dev.key): it is recognised by its content, whatever file or
+# variable holds it (a test keeps this equal to the file's key).
+DEV_KEY_SHA256 = "c2088f2fefc9da8e1779787a859f48dbc05026c40653834fdf3c8a22e16d9454"
+
+
+def is_dev_key(key: bytes) -> bool:
+    """Whether `key` is the repository's public demo key."""
+    return hashlib.sha256(key).hexdigest() == DEV_KEY_SHA256
+
+
+def fleet_key(cfg: FleetConfig, allow_dev: bool = False) -> bytes:
     """The fleet's HMAC-SHA256 key: from the environment variable auth.key_env when it is set (so a lab can
     inject its key without editing files, and a forgotten demo key file is never used over it), else from
-    auth.key_file. Raises ConfigError when neither yields a valid key."""
+    auth.key_file. Raises ConfigError when neither yields a valid key, and when the key is the public demo key
+    under `backend: real` unless allow_dev (`--dev`): anyone with the repository can sign with that key."""
     source = fleet_key_source(cfg)
     if source.startswith("env "):
         origin = f"environment variable {cfg.auth.key_env} (auth.key_env of {cfg.source})"
-        return _parse_key(os.environ[cfg.auth.key_env], origin)
-    assert cfg.auth.key_file is not None
-    try:
-        text = cfg.auth.key_file.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        why = getattr(exc, "strerror", None) or "not a UTF-8 text file"
-        raise ConfigError(f"{cfg.source}: auth.key_file: cannot read {cfg.auth.key_file}: {why}") from None
-    return _parse_key(text, f"{cfg.auth.key_file} (auth.key_file of {cfg.source})")
+        key = _parse_key(os.environ[cfg.auth.key_env], origin)
+    else:
+        assert cfg.auth.key_file is not None
+        try:
+            text = cfg.auth.key_file.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            why = getattr(exc, "strerror", None) or "not a UTF-8 text file"
+            raise ConfigError(
+                f"{cfg.source}: auth.key_file: cannot read {cfg.auth.key_file}: {why}"
+            ) from None
+        origin = f"{cfg.auth.key_file} (auth.key_file of {cfg.source})"
+        key = _parse_key(text, origin)
+    if cfg.backend == "real" and not allow_dev and is_dev_key(key):
+        raise ConfigError(
+            f"{origin}: the public demo key, refused under backend: real (anyone with the repository can sign "
+            "with it): make the lab's own key (docs/deploy.md), or pass --dev on a network no one else shares"
+        )
+    return key
 
 
 # --- Fleet and mission together -----------------------------------------------------------------------------

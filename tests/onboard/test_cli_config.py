@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 from pathlib import Path
@@ -124,4 +125,40 @@ def test_fleet_and_mission_args_default_to_the_repository_files():
     assert (ROOT / args.fleet).is_file() and (ROOT / args.mission).is_file()
     only_fleet = argparse.ArgumentParser()
     add_fleet_mission_args(only_fleet, mission=False)
-    assert vars(only_fleet.parse_args(["--fleet", "x.yaml"])) == {"fleet": "x.yaml"}
+    assert vars(only_fleet.parse_args(["--fleet", "x.yaml"])) == {"fleet": "x.yaml", "dev": False}
+
+
+DEV_KEY_HEX = next(
+    ln.strip()
+    for ln in (ROOT / "deploy" / "keys" / "dev.key").read_text().splitlines()
+    if ln.strip()[:1] != "#"
+)
+
+
+def test_the_demo_key_is_known_by_its_content():
+    from onboard.config import DEV_KEY_SHA256, is_dev_key
+
+    assert is_dev_key(bytes.fromhex(DEV_KEY_HEX)) and not is_dev_key(bytes.fromhex("3c" * 32))
+    assert hashlib.sha256(bytes.fromhex(DEV_KEY_HEX)).hexdigest() == DEV_KEY_SHA256
+
+
+def test_the_demo_key_is_refused_under_backend_real_unless_dev_and_warned_about_under_any_name(tmp_path):
+    lab = ("config", "check", "--fleet", "deploy/fleet-lab.yaml")  # backend: real, key from MECA_FLEET_KEY
+    refused = _meca(*lab, env_key=DEV_KEY_HEX)
+    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1, refused.stderr
+    assert "public demo key, refused under backend: real" in refused.stderr and "--dev" in refused.stderr
+    allowed = _meca(*lab, "--dev", env_key=DEV_KEY_HEX)
+    assert allowed.returncode == 0, allowed.stderr
+    assert "WARNING: the public demo key" in allowed.stdout
+    assert "WARNING" not in _meca(*lab, env_key="3c" * 32).stdout  # a lab's own key
+    # The demo key under another file name, on the sim backend: accepted, with the warning.
+    fleet = (
+        (ROOT / "deploy" / "fleet.yaml").read_text().replace("key_file: keys/dev.key", "key_file: lab.key")
+    )
+    (tmp_path / "lab.key").write_text(DEV_KEY_HEX + "\n")
+    for rel in ("zenoh", "keys"):
+        (tmp_path / rel).symlink_to(ROOT / "deploy" / rel)
+    (tmp_path / "fleet.yaml").write_text(fleet)
+    renamed = _meca("config", "check", "--fleet", str(tmp_path / "fleet.yaml"))
+    assert renamed.returncode == 0, renamed.stderr
+    assert "WARNING: the public demo key" in renamed.stdout
