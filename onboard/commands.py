@@ -310,8 +310,9 @@ def _display_path(path: Path) -> str:
         return str(path)
 
 
-def _check_zenoh_configs(fleet: FleetConfig) -> dict[str, list[str]]:
-    """Parse every zenoh session config the fleet names with zenoh itself; {file: [key paths naming it]}."""
+def _check_zenoh_configs(fleet: FleetConfig, warnings: list[str] | None = None) -> dict[str, list[str]]:
+    """Parse every zenoh session config the fleet names with zenoh itself; {file: [key paths naming it]}.
+    What a config exposes to the network is added to `warnings` (`_zenoh_exposure`)."""
     import zenoh
 
     from onboard.errors import ConfigError
@@ -326,14 +327,37 @@ def _check_zenoh_configs(fleet: FleetConfig) -> dict[str, list[str]]:
         if not path.is_file():
             raise ConfigError(f"{fleet.source}: {key}: file not found: {_display_path(path)}")
         try:
-            zenoh.Config.from_file(str(path))
+            config = zenoh.Config.from_file(str(path))
         except zenoh.ZError as exc:
             message = _zenoh_message(exc)
             raise ConfigError(
                 f"{fleet.source}: {key}: {_display_path(path)}: zenoh rejects it: {message}"
             ) from None
         checked[path] = [key]
+        if warnings is not None:
+            warnings += [f"{_display_path(path)} ({key}): {w}" for w in _zenoh_exposure(config)]
     return {_display_path(path): keys for path, keys in checked.items()}
+
+
+_ALL_INTERFACES = re.compile(r"^(tcp|udp|quic|ws)/(0\.0\.0\.0|\[::\]):")
+
+
+def _zenoh_exposure(config) -> list[str]:
+    """What a zenoh config opens to the network: a peer or router listening on every interface without
+    TLS, where anyone who reaches the host can publish and subscribe (a client listens on nothing)."""
+    mode = json.loads(config.get_json("mode"))
+    if mode not in ("peer", "router"):
+        return []
+    listen = json.loads(config.get_json("listen/endpoints"))
+    if isinstance(listen, dict):  # per-mode defaults: {"router": [...], "peer": [...]}
+        listen = listen.get(mode, [])
+    exposed = [e for e in listen if _ALL_INTERFACES.match(str(e))]
+    if not exposed:
+        return []
+    return [
+        f"a {mode} listening on every interface without TLS ({', '.join(exposed)}): anyone on the network "
+        "can publish to the fleet; bind 127.0.0.1 or a lab interface, or use the TLS configs"
+    ]
 
 
 def _zenoh_message(exc: Exception) -> str:
@@ -370,7 +394,13 @@ def _config_check(args: argparse.Namespace) -> int:
     }
     if is_dev_key(key):  # by its content, whatever file or variable holds it
         key_note["warning"] = "the public demo key: a lab replaces it (docs/deploy.md)"
-    zenoh_files = _check_zenoh_configs(fleet)
+    warnings: list[str] = []
+    zenoh_files = _check_zenoh_configs(fleet, warnings)
+    if not mission.safety.collision_shield:
+        warnings.append(
+            f"{_display_path(mission.source)}: safety.collision_shield is false: nothing slows a robot before "
+            "it touches another robot, a target or an obstacle"
+        )
     derived = {
         "enabled_robots": [r.id for r in fleet.enabled_robots],
         "policy_period_s": mission.policy_period_s,
@@ -379,7 +409,7 @@ def _config_check(args: argparse.Namespace) -> int:
     }
     fleet_d, mission_d = to_dict(fleet, _display_path), to_dict(mission, _display_path)
     if args.json:
-        checks = {"fleet_key": key_note, "zenoh_configs": zenoh_files}
+        checks = {"fleet_key": key_note, "zenoh_configs": zenoh_files, "warnings": warnings}
         report = {"fleet": fleet_d, "mission": mission_d, "derived": derived, "checks": checks}
         print(json.dumps(report, indent=2))
         return 0
@@ -406,6 +436,8 @@ def _config_check(args: argparse.Namespace) -> int:
         if len(roles) < len(keys):
             roles.append(f"{len(keys) - len(roles)} robot(s)")
         print(f"# zenoh accepts {path} (used by {', '.join(roles)})")
+    for w in warnings:
+        print(f"# WARNING: {w}")
     if not derived["model_exists"]:
         print(f"# note: the model {_display_path(mission.model)} does not exist yet (train and export one)")
     return 0

@@ -162,3 +162,43 @@ def test_the_demo_key_is_refused_under_backend_real_unless_dev_and_warned_about_
     renamed = _meca("config", "check", "--fleet", str(tmp_path / "fleet.yaml"))
     assert renamed.returncode == 0, renamed.stderr
     assert "WARNING: the public demo key" in renamed.stdout
+
+
+def test_config_check_warns_about_a_peer_listening_on_every_interface_and_a_disabled_shield(tmp_path):
+    (tmp_path / "zenoh").mkdir()
+    (tmp_path / "zenoh" / "open-peer.json5").write_text(
+        '{ mode: "peer", listen: { endpoints: ["tcp/0.0.0.0:17999"] }, scouting: { multicast: { enabled: false } } }'
+    )
+    fleet = (ROOT / "deploy" / "fleet.yaml").read_text()
+    fleet = fleet.replace("ground: zenoh/peer-loopback.json5", "ground: zenoh/open-peer.json5")
+    fleet = fleet.replace(
+        "robot: zenoh/peer-loopback.json5", f"robot: {ROOT}/deploy/zenoh/peer-loopback.json5"
+    )
+    fleet = fleet.replace(
+        "plant: zenoh/peer-loopback.json5", f"plant: {ROOT}/deploy/zenoh/peer-loopback.json5"
+    )
+    fleet = fleet.replace("key_file: keys/dev.key", f"key_file: {ROOT}/deploy/keys/dev.key")
+    (tmp_path / "fleet.yaml").write_text(fleet)
+    mission = (ROOT / "deploy" / "mission.yaml").read_text()
+    mission = mission.replace("collision_shield: true", "collision_shield: false")
+    mission = mission.replace("model: models/meca_rg.onnx", f"model: {ROOT}/deploy/models/meca_rg.onnx")
+    (tmp_path / "mission.yaml").write_text(mission)
+    args = (
+        "config",
+        "check",
+        "--fleet",
+        str(tmp_path / "fleet.yaml"),
+        "--mission",
+        str(tmp_path / "mission.yaml"),
+    )
+    out = _meca(*args)
+    assert out.returncode == 0, out.stderr
+    warnings = [ln for ln in out.stdout.splitlines() if ln.startswith("# WARNING:")]
+    assert len(warnings) == 2, out.stdout
+    assert "open-peer.json5 (zenoh.ground): a peer listening on every interface without TLS" in warnings[0]
+    assert "tcp/0.0.0.0:17999" in warnings[0]
+    assert "safety.collision_shield is false" in warnings[1]
+    report = json.loads(_meca(*args, "--json").stdout)
+    assert len(report["checks"]["warnings"]) == 2
+    shipped = json.loads(_meca("config", "check", "--json").stdout)
+    assert shipped["checks"]["warnings"] == []  # the loopback demo configs expose nothing
