@@ -82,6 +82,7 @@ from onboard.zsession import ZenohSession, load_config
 
 ALIVE_ROLE = "robot"  # liveliness role of agents: meca/<fleet>/alive/robot/<id>
 STATUS_PERIOD_S = 0.2  # status heartbeat period [s of clock time]: 5 Hz
+MALFORMED_LOG_PERIOD_NS = 1_000_000_000  # at most one line a second about malformed payloads
 LATENCY_WINDOW = 1024  # inference latencies kept for the status percentiles [ticks]
 MAX_DIFF_GAP_S = 0.5  # finite-difference velocities only across frames closer than this [s]
 
@@ -378,6 +379,11 @@ class Agent:
         self._reject_reasons: collections.Counter[str] = collections.Counter()
         self._last_reject = ""
         self._logged_rejects = 0
+        # malformed payloads by topic ("mocap", "mission") and the last one's error, logged with the rejects
+        self._malformed_by: collections.Counter[str] = collections.Counter()
+        self._last_malformed: dict[str, str] = {}
+        self._logged_malformed = 0
+        self._malformed_logged_ns: int | None = None  # clock time of the last such line
         self._inference = LatencyWindow(options.latency_window)
         self._velocities = VelocityEstimator()
         self._frame_velocities: dict[str, tuple[float, float]] = {}
@@ -402,9 +408,8 @@ class Agent:
         now = self.clock.now_ns()
         try:
             frame = protocol.decode_mocap_frame(sample.payload.to_bytes())
-        except ProtocolError:
-            with self._count_lock:
-                self.malformed += 1
+        except ProtocolError as exc:
+            self._count_malformed("mocap", exc)
             return
         previous = self._slot.peek()
         if previous is not None:
@@ -426,12 +431,17 @@ class Agent:
                 self._reject_reasons[exc.reason] += 1
                 self._last_reject = str(exc)
             return
-        except ProtocolError:
-            with self._count_lock:
-                self.malformed += 1
+        except ProtocolError as exc:
+            self._count_malformed("mission", exc)
             return
         self._missions.append((now, cmd))
         self.wake.set()
+
+    def _count_malformed(self, topic: str, exc: ProtocolError) -> None:
+        with self._count_lock:
+            self.malformed += 1
+            self._malformed_by[topic] += 1
+            self._last_malformed[topic] = str(exc)[:160]
 
     # --- signals -------------------------------------------------------------------------------------------
 
@@ -556,6 +566,29 @@ class Agent:
                 f"(since start: {reasons}; last: {last})",
             )
             self._logged_rejects = rejected
+        self._log_malformed()
+
+    def _log_malformed(self) -> None:
+        """One line for the malformed payloads since the last one, by topic, with the last error of each, at
+        most once a second: a flood costs a line a second, not a line per payload."""
+        now = self.clock.now_ns()
+        if (
+            self._malformed_logged_ns is not None
+            and now - self._malformed_logged_ns < MALFORMED_LOG_PERIOD_NS
+        ):
+            return
+        with self._count_lock:
+            total = self.malformed
+            if total == self._logged_malformed:
+                return
+            by = ", ".join(f"{t} {n}" for t, n in sorted(self._malformed_by.items()))
+            last = "; ".join(f"{t}: {e}" for t, e in sorted(self._last_malformed.items()))
+        _log(
+            self.robot.id,
+            f"dropped {total - self._logged_malformed} malformed payload(s) (since start: {by}; last {last})",
+        )
+        self._logged_malformed = total
+        self._malformed_logged_ns = now
 
     def _watchdog_deadline_ns(self) -> int | None:
         """While RUNNING: when the newest frame or heartbeat turns stale [clock ns] (1 ns past its limit, the

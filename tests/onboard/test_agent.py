@@ -479,6 +479,12 @@ def test_a_stream_of_malformed_frames_is_counted_while_the_agent_keeps_running(a
     assert wait_until(lambda: agent.latest_status().seq >= seq + 2, timeout_s=2.0)  # still publishing status
     assert agent.proc.poll() is None
     assert agent.latest_status().state == "RUNNING"  # the good frames kept coming in between
+    # Logged by topic with the last error, at most a line a second: not one line per payload.
+    assert wait_until(lambda: "mission 1" in agent.log(), timeout_s=3.0), agent.log()
+    lines = [ln for ln in agent.log().splitlines() if "malformed payload(s)" in ln]
+    assert 1 <= len(lines) <= 3, lines
+    assert "mocap" in lines[0] and "mocap: " in lines[0]  # the count and the decoder's own reason
+    assert any("mission 1" in ln and "mission: " in ln for ln in lines), lines
     # Only malformed frames for a while: stale -> HOLD; then valid frames again: RUNNING.
     agent.feed_frames.clear()
     stop_bad = threading.Event()
