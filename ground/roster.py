@@ -6,7 +6,7 @@ Health of one robot (`Roster.snapshot`):
             process dies and its link closes; after a host or network failure it is the session lease, 10 s
             by default), or nothing was heard from it for `lost_after_s` = max(1 s, 6 status periods),
             or it was never heard at all
-    stale   its token is there but no status came for more than 3 status periods
+    stale   its token is there but no status came for more than 3 status periods (1.5 when none came yet)
     alive   otherwise
 
 The status period of each robot is measured (an average of the intervals between its status messages;
@@ -36,6 +36,10 @@ if TYPE_CHECKING:
 ROBOT_ROLE = "robot"  # agents declare keys.alive(fleet, ROBOT_ROLE, robot_id)
 DEFAULT_STATUS_PERIOD_S = 0.5  # agents publish status at 2 Hz or more
 STALE_STATUS_PERIODS = 3  # no status for this many status periods: stale (it counts statuses, not frame ages)
+# A token and no status at all for this many (default) status periods: stale. An agent sends its first status
+# as it declares its token, so a process that holds its session but does not run (SIGSTOP, a hang) shows
+# within `meca mission status`'s one-second listen.
+FIRST_STATUS_PERIODS = 1.5
 # Agents also publish a status at once on every state change (on top of their periodic one), so a mission
 # start gives bursts milliseconds apart: intervals shorter than this are not a status period and are not
 # averaged in (a period measured from them made every robot "stale" a few ms after a burst).
@@ -142,6 +146,9 @@ class Roster:
             health, reason = "lost", "never heard"
         elif age > lost_after:
             health, reason = "lost", f"nothing heard for {age:.1f} s"
+        elif r.last_status_ns is None and age > FIRST_STATUS_PERIODS * period:
+            # a token but no status: the process holds its zenoh session but does not run (stopped, hung)
+            health, reason = "stale", f"liveliness token but no status in {age:.1f} s"
         elif age > STALE_STATUS_PERIODS * period:
             health, reason = "stale", f"no status for {age:.1f} s"
         else:

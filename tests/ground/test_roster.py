@@ -206,3 +206,47 @@ def test_a_killed_agent_process_is_flagged_lost_within_500_ms(hub, tmp_path):
         proc.wait()
         watch.close()
         watcher.close()
+
+
+def test_a_token_without_any_status_is_stale_after_one_and_a_half_status_periods():
+    # A SIGSTOPped or hung agent keeps its zenoh session, so its token stays: `meca mission status` listens
+    # 1 s and must not call it alive.
+    clock = ManualClock()
+    roster = Roster(IDS, clock)
+    roster.token("r1", True)
+    clock.advance(0.7)
+    assert roster.health()["r1"] == "alive"
+    clock.advance(0.1)
+    h = roster.snapshot()["r1"]
+    assert (h.health, h.reason) == ("stale", "liveliness token but no status in 0.8 s")
+    feed_statuses(roster, clock, "r1", 1, 0.1)  # its first status
+    assert roster.health()["r1"] == "alive"
+
+
+@pytest.mark.slow
+def test_a_stopped_agent_process_is_stale_to_a_fresh_roster_within_one_second(hub, tmp_path):
+    # SIGSTOP: the process holds its zenoh session (the router keeps its token) but sends nothing. A roster
+    # that starts listening then (as `meca mission status` does) must not call it alive.
+    from tests.ground.helpers import write_files
+
+    files = write_files(tmp_path, hub.port, n_robots=3, n_targets=1)
+    proc = start_agent_process(files, "r2", tmp_path / "agent.log")
+    watcher = client_session(hub.port)
+    clock = RealClock()
+    watch = None
+    try:
+        wait_ready(proc)
+        os.kill(proc.pid, signal.SIGSTOP)
+        roster = Roster(IDS, clock)
+        watch = FleetWatch(watcher.session, FLEET, roster, clock)
+        assert wait_until(lambda: (watch.pump(), roster.snapshot()["r2"].token)[1], timeout_s=5.0)
+        # stale within 1.5 status periods; a status still in flight at the stop can delay it to 3 periods
+        assert wait_until(lambda: (watch.pump(), roster.health()["r2"] == "stale")[1], timeout_s=2.0)
+        assert "no status" in roster.snapshot()["r2"].reason
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.kill()
+        proc.wait()
+        if watch is not None:
+            watch.close()
+        watcher.close()
