@@ -71,10 +71,23 @@ class ScaledClock:
 
 def clock_from_env(scale: float | None = None, epoch_ns: int | None = None) -> Clock:
     """The run's clock: explicit arguments win over MECA_TIME_SCALE / MECA_EPOCH_NS; real time by default."""
+    from onboard.errors import ConfigError
+
     if scale is None:
-        scale = float(os.environ.get("MECA_TIME_SCALE", "1"))
+        text = os.environ.get("MECA_TIME_SCALE", "1")
+        try:
+            scale = float(text)
+        except ValueError:
+            raise ConfigError(f"MECA_TIME_SCALE: expected a number in (0, 1e4), got {text!r}") from None
     if epoch_ns is None and os.environ.get("MECA_EPOCH_NS"):
-        epoch_ns = int(os.environ["MECA_EPOCH_NS"])
+        try:
+            epoch_ns = int(os.environ["MECA_EPOCH_NS"])
+        except ValueError:
+            raise ConfigError(
+                f"MECA_EPOCH_NS: expected an integer [ns], got {os.environ['MECA_EPOCH_NS']!r}"
+            ) from None
     if scale == 1.0:
         return RealClock()
+    if not 0.0 < scale < 1e4:  # also refuses nan
+        raise ConfigError(f"time scale: expected a number in (0, 1e4), got {scale!r}")
     return ScaledClock(scale, epoch_ns)

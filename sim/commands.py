@@ -203,8 +203,11 @@ def _nonneg_float(text: str) -> float:
 
 
 def _pos_float(text: str) -> float:
-    v = _nonneg_float(text)
-    if v == 0.0:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not 0.0 < v < float("inf"):  # also refuses nan
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return v
 
