@@ -358,7 +358,10 @@ class Agent:
         self.zenoh_path = zenoh_path
         self.zenoh_config = load_config(zenoh_path)
 
-        self.verifier = MissionVerifier(key, clock=self.clock.now_ns, fleet=self.fleet.fleet)
+        # Commands signed before this process started are refused (a restart forgets the senders' seqs).
+        self.verifier = MissionVerifier(
+            key, clock=self.clock.now_ns, fleet=self.fleet.fleet, not_before_ns=self.clock.now_ns()
+        )
         self.controller = Controller.from_config(
             self.model, self.mission, self.robot, self.clock.now_ns, tick_on_frame=options.tick_on_frame
         )

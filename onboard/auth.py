@@ -86,8 +86,11 @@ class MissionVerifier:
 
     Rejections raise AuthError with reason bad_mac (forged or altered), wrong_fleet (fleet given and differs),
     replayed (seq not above the last accepted seq of that sender), stale / future (t_ns more than window_ns
-    [ns] before / after clock() [ns, wall time]); malformed payloads raise WireError as `decode` does.
-    Only an accepted command updates the per-sender seq. Thread-safe.
+    [ns] before / after clock() [ns, wall time]), before_start (t_ns before not_before_ns: signed before this
+    verifier's process started, so a command captured earlier cannot be replayed to a restarted agent, which
+    has forgotten the senders' seqs; e-stops are exempt, a replayed one can only stop the robot); malformed
+    payloads raise WireError as `decode` does. Only an accepted command updates the per-sender seq.
+    Thread-safe. The window is also the clock skew tolerated between signer and verifier (docs/deploy.md).
     """
 
     def __init__(
@@ -97,6 +100,7 @@ class MissionVerifier:
         clock: Callable[[], int] = time.time_ns,
         *,
         fleet: str | None = None,
+        not_before_ns: int | None = None,
     ) -> None:
         self._key = _check_key(key)
         if window_ns <= 0:
@@ -106,6 +110,7 @@ class MissionVerifier:
         self.fleet = None if fleet is None else _id("fleet", fleet)
         self._last_seq: dict[str, int] = {}
         self._lock = threading.Lock()
+        self.not_before_ns = not_before_ns
 
     def last_seq(self, sender: str) -> int | None:
         """The seq of the last command accepted from `sender`, None if none yet."""
@@ -129,5 +134,11 @@ class MissionVerifier:
                 raise AuthError("stale", f"mission t_ns {cmd.t_ns} is {(now - cmd.t_ns) / 1e9:.3f} s old")
             if cmd.t_ns > now + self.window_ns:
                 raise AuthError("future", f"mission t_ns {cmd.t_ns} is {(cmd.t_ns - now) / 1e9:.3f} s ahead")
+            if self.not_before_ns is not None and cmd.t_ns < self.not_before_ns and cmd.kind != "estop":
+                raise AuthError(
+                    "before_start",
+                    f"mission t_ns {cmd.t_ns} is {(self.not_before_ns - cmd.t_ns) / 1e9:.3f} s before this "
+                    "agent started (a replay of an earlier command?)",
+                )
             self._last_seq[cmd.sender] = cmd.seq
         return cmd
