@@ -3,6 +3,7 @@ killed agent process is flagged lost (acceptance: within 500 ms)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import time
@@ -181,31 +182,41 @@ def test_a_closed_agent_session_is_flagged_lost_within_500_ms(hub):
         watcher.close()
 
 
-@pytest.mark.slow
-def test_a_killed_agent_process_is_flagged_lost_within_500_ms(hub, tmp_path):
+@contextlib.contextmanager
+def _agent_process(hub, tmp_path, robot_id: str = "r2"):
+    """A real agent process of a 3-robot fleet on the hub, ready, and a client session to watch it from."""
     from tests.ground.helpers import write_files
 
     files = write_files(tmp_path, hub.port, n_robots=3, n_targets=1)
-    proc = start_agent_process(files, "r2", tmp_path / "agent.log")
+    proc = start_agent_process(files, robot_id, tmp_path / "agent.log")
     watcher = client_session(hub.port)
-    clock = RealClock()
-    roster = Roster(IDS, clock)
-    watch = FleetWatch(watcher.session, FLEET, roster, clock)
     try:
         wait_ready(proc)
-        assert wait_until(lambda: (watch.pump(), roster.health()["r2"] == "alive")[1], timeout_s=10.0)
-        t_kill = time.monotonic()
-        os.kill(proc.pid, signal.SIGKILL)
-        assert wait_until(lambda: (watch.pump(), roster.health()["r2"] == "lost")[1], timeout_s=2.0)
-        flagged_s = time.monotonic() - t_kill
-        assert roster.snapshot()["r2"].reason == "liveliness token gone"
-        assert flagged_s < 0.5, flagged_s
+        yield proc, watcher
     finally:
         if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGCONT)  # a stopped process must run to be killed and reaped cleanly
             proc.kill()
         proc.wait()
-        watch.close()
         watcher.close()
+
+
+@pytest.mark.slow
+def test_a_killed_agent_process_is_flagged_lost_within_500_ms(hub, tmp_path):
+    clock = RealClock()
+    roster = Roster(IDS, clock)
+    with _agent_process(hub, tmp_path) as (proc, watcher):
+        watch = FleetWatch(watcher.session, FLEET, roster, clock)
+        try:
+            assert wait_until(lambda: (watch.pump(), roster.health()["r2"] == "alive")[1], timeout_s=10.0)
+            t_kill = time.monotonic()
+            os.kill(proc.pid, signal.SIGKILL)
+            assert wait_until(lambda: (watch.pump(), roster.health()["r2"] == "lost")[1], timeout_s=2.0)
+            flagged_s = time.monotonic() - t_kill
+            assert roster.snapshot()["r2"].reason == "liveliness token gone"
+            assert flagged_s < 0.5, flagged_s
+        finally:
+            watch.close()
 
 
 def test_a_token_without_any_status_is_stale_after_one_and_a_half_status_periods():
@@ -227,26 +238,15 @@ def test_a_token_without_any_status_is_stale_after_one_and_a_half_status_periods
 def test_a_stopped_agent_process_is_stale_to_a_fresh_roster_within_one_second(hub, tmp_path):
     # SIGSTOP: the process holds its zenoh session (the router keeps its token) but sends nothing. A roster
     # that starts listening then (as `meca mission status` does) must not call it alive.
-    from tests.ground.helpers import write_files
-
-    files = write_files(tmp_path, hub.port, n_robots=3, n_targets=1)
-    proc = start_agent_process(files, "r2", tmp_path / "agent.log")
-    watcher = client_session(hub.port)
     clock = RealClock()
-    watch = None
-    try:
-        wait_ready(proc)
+    with _agent_process(hub, tmp_path) as (proc, watcher):
         os.kill(proc.pid, signal.SIGSTOP)
         roster = Roster(IDS, clock)
         watch = FleetWatch(watcher.session, FLEET, roster, clock)
-        assert wait_until(lambda: (watch.pump(), roster.snapshot()["r2"].token)[1], timeout_s=5.0)
-        # stale within 1.5 status periods; a status still in flight at the stop can delay it to 3 periods
-        assert wait_until(lambda: (watch.pump(), roster.health()["r2"] == "stale")[1], timeout_s=2.0)
-        assert "no status" in roster.snapshot()["r2"].reason
-    finally:
-        os.kill(proc.pid, signal.SIGCONT)
-        proc.kill()
-        proc.wait()
-        if watch is not None:
+        try:
+            assert wait_until(lambda: (watch.pump(), roster.snapshot()["r2"].token)[1], timeout_s=5.0)
+            # stale within 1.5 status periods; a status still in flight at the stop can delay it to 3 periods
+            assert wait_until(lambda: (watch.pump(), roster.health()["r2"] == "stale")[1], timeout_s=2.0)
+            assert "no status" in roster.snapshot()["r2"].reason
+        finally:
             watch.close()
-        watcher.close()
