@@ -342,8 +342,8 @@ def tick_stages(
     outside the total)."""
     import time
 
-    from onboard.agent import FrameReader, VelocityEstimator
     from onboard.controller import Controller
+    from onboard.frame_reader import FrameReader, VelocityEstimator
     from onboard.model import PolicyModel
     from onboard.protocol import RobotCommand
 

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from onboard import protocol, spec
-from onboard.agent import FrameReader, VelocityEstimator
 from onboard.config import FleetConfig, MissionConfig, RobotConfig
 from onboard.controller import Controller, Step
+from onboard.frame_reader import FrameReader, VelocityEstimator
 from onboard.model import PolicyModel
 from sim.plant import Plant
 from sim.scene import PlantParams, Scene

@@ -21,7 +21,7 @@ import pytest
 import zenoh
 
 from onboard import keys, protocol, spec
-from onboard.agent import ALIVE_ROLE, FrameReader, LatencyWindow, LatestSlot, VelocityEstimator
+from onboard.agent import ALIVE_ROLE, LatencyWindow, LatestSlot
 from onboard.bench_onboard import (
     TICK_STAGES,
     agent_zenoh_config,
@@ -34,6 +34,7 @@ from onboard.clock import Clock, RealClock, ScaledClock
 from onboard.commands import cpu_list
 from onboard.config import load_fleet, load_mission
 from onboard.errors import MecaError
+from onboard.frame_reader import FrameReader, VelocityEstimator
 from onboard.model import PolicyModel, file_sha256
 from onboard.observation import build_observation
 from onboard.protocol import MissionSigner, MocapBody, MocapFrame, RobotCommand, RobotStatus

@@ -8,9 +8,10 @@ from __future__ import annotations
 import pytest
 
 from onboard import protocol, spec
-from onboard.agent import Agent, AgentOptions, FrameReader, VelocityEstimator
+from onboard.agent import Agent, AgentOptions
 from onboard.config import load_fleet, load_mission
 from onboard.controller import MIN_DT_S, Controller, Step
+from onboard.frame_reader import FrameReader, VelocityEstimator
 from onboard.model import PolicyModel
 from onboard.protocol import MocapFrame
 from onboard.safety import SafetyLayer, SafetyLimits

@@ -1,4 +1,4 @@
-"""The collision shield keeps what the tracker lost (`onboard.agent.FrameReader`): a neighbour marked invalid or
+"""The collision shield keeps what the tracker lost (`onboard.frame_reader.FrameReader`): a neighbour marked invalid or
 gone from the frame stays at its last pose, grown by its top speed times its age, until safety.shield_memory_s;
 then the robot holds. Static bodies stay where they were last seen."""
 
@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from onboard.agent import FrameReader, VelocityEstimator
 from onboard.config import load_fleet, load_mission
+from onboard.frame_reader import FrameReader, VelocityEstimator
 from onboard.safety import SafetyLayer, SafetyLimits
 from tests.conftest import REPO_ROOT
 from tests.messages import At, mocap_frame
