@@ -32,8 +32,16 @@ def register(sub: argparse._SubParsersAction, formatter_class: type) -> None:
         help="with --resume: take the curriculum (stages) from --config instead of the checkpoint",
     )
     t.add_argument("--force", action="store_true", help="start over even if RUN_DIR has a checkpoint")
-    t.add_argument("--max-updates", type=int, help="stop after this many PPO updates (this session)")
-    t.add_argument("--time-budget-min", type=float, help="stop after this many minutes (this session)")
+    t.add_argument(
+        "--max-updates",
+        type=int,
+        help="stop after this many PPO updates (this invocation; --resume continues)",
+    )
+    t.add_argument(
+        "--time-budget-min",
+        type=float,
+        help="stop after this many minutes (this invocation; --resume continues)",
+    )
     t.set_defaults(func=_train)
 
     p = sub.add_parser(
