@@ -19,6 +19,7 @@ from onboard.extras import extra_for, missing_extra_message, missing_for_childre
 COMMAND_MODULES = (
     "onboard.commands",
     "onboard.init_lab",
+    "onboard.fleet_keys",
     "sim.commands",
     "sim.study_commands",
     "training.commands",

@@ -61,7 +61,7 @@ lines starting with '#' are comments.
 
 Make one:
 
-  python -c "import secrets; print(secrets.token_hex(32))" > {key} && chmod 600 {key}
+  meca keys new {key}
 
 and give the same key to the ground station and to every robot. Or set auth.key_file: null and
 export MECA_FLEET_KEY=<hex> on each machine (fleet-lab.yaml does that).

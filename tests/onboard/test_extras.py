@@ -76,6 +76,7 @@ RUN_WITHOUT_EXTRAS = [
 ONBOARD_ONLY = {
     ("config", "check"),
     ("init",),
+    ("keys", "new"),
     ("router",),
     ("onboard",),
     ("bench", "onboard"),

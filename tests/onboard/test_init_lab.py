@@ -59,7 +59,7 @@ def test_init_writes_the_lab_folder_with_no_key(tmp_path):
     fleet = (lab / "fleet.yaml").read_text(encoding="utf-8")
     assert f"  key_file: {KEY_FILE}\n" in fleet and "dev.key" not in fleet
     readme = (lab / "keys" / "README").read_text(encoding="utf-8")
-    assert "secrets.token_hex(32)" in readme and str(lab / KEY_FILE) in readme
+    assert "meca keys new" in readme and str(lab / KEY_FILE) in readme
     for name in ("mission.yaml", "zenoh/peer-loopback.json5", "zenoh/client-robot.json5"):
         assert (lab / name).read_bytes() == (DEPLOY / name).read_bytes()
     # comments that name the repository's deploy/zenoh/ folder name the lab's zenoh/ folder
