@@ -9,20 +9,11 @@ from onboard.agent import Agent, AgentOptions
 from onboard.auth import AuthError, MissionSigner, MissionVerifier
 from onboard.config import fleet_key, load_fleet
 from tests.conftest import REPO_ROOT
+from tests.ground.helpers import ManualClock
 
 FLEET_FILE = REPO_ROOT / "deploy" / "fleet.yaml"
 MISSION_FILE = REPO_ROOT / "deploy" / "mission.yaml"
 T_START = 1_000_000_000_000
-
-
-class ManualClock:
-    scale = 1.0
-
-    def __init__(self, t_ns: int) -> None:
-        self.t_ns = t_ns
-
-    def now_ns(self) -> int:
-        return self.t_ns
 
 
 def test_the_verifier_refuses_what_was_signed_before_it_started_but_an_estop():
