@@ -406,6 +406,8 @@ class Agent:
     def _log_malformed(self) -> None:
         """One line for the malformed payloads since the last one, by topic, with the last error of each, at
         most once a second: a flood costs a line a second, not a line per payload."""
+        if self.malformed == self._logged_malformed:  # the usual pass: nothing new (re-read under the lock)
+            return
         now = self.clock.now_ns()
         if (
             self._malformed_logged_ns is not None
