@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import chain
 from operator import attrgetter
+from typing import Any
 
 import numpy as np
 
@@ -274,4 +275,92 @@ def log_events(messages: Sequence[Message], refused: dict[int, int]) -> list[tup
             out.append((m.log_time, _LOG_LEVELS.get(o.get("level"), "unknown"), str(o.get("message"))))
         except (ValueError, AttributeError, TypeError):
             _refuse(refused, m.channel_id)
+    return out
+
+
+# --- Columns of consecutive parts of one file, joined as if read in one go --------------------------------
+
+
+def _stable_by(t: np.ndarray) -> np.ndarray | None:
+    """The order that sorts t stably, None when it is sorted already."""
+    return np.argsort(t, kind="stable") if (np.diff(t) < 0).any() else None
+
+
+def join_mocap(parts: Sequence[MocapSeries | None]) -> MocapSeries | None:
+    """The frames of consecutive parts of a file as one MocapSeries: the one `mocap_series` makes of all their
+    messages (columns in first-seen order, frames stably sorted by capture time)."""
+    present = [p for p in parts if p is not None]
+    if len(present) <= 1:
+        return present[0] if present else None
+    ids, kinds = list(present[0].ids), list(present[0].kinds)
+    column = {b: i for i, b in enumerate(ids)}
+    for p in present[1:]:
+        for b, kind in zip(p.ids, p.kinds, strict=True):
+            if b not in column:
+                column[b] = len(ids)
+                ids.append(b)
+                kinds.append(kind)
+    f = sum(p.t_ns.size for p in present)
+    pos = np.full((f, len(ids), 2), np.nan)
+    ok = np.zeros((f, len(ids)), dtype=bool)
+    at = 0
+    for p in present:
+        cols = np.array([column[b] for b in p.ids], dtype=np.intp)
+        pos[at : at + p.t_ns.size, cols] = p.pos
+        ok[at : at + p.t_ns.size, cols] = p.valid
+        at += p.t_ns.size
+    t = np.concatenate([p.t_ns for p in present])
+    logs = np.concatenate([p.log_ns for p in present])
+    seqs = np.concatenate([p.seq for p in present])
+    order = _stable_by(t)
+    if order is not None:
+        t, logs, seqs, pos, ok = t[order], logs[order], seqs[order], pos[order], ok[order]
+    return MocapSeries(ids=ids, kinds=kinds, t_ns=t, log_ns=logs, seq=seqs, pos=pos, valid=ok)
+
+
+def _by_robot_parts(parts: Sequence[dict[str, Any]]) -> dict[str, list[Any]]:
+    """robot id -> its series in each part that has it, robots in first-seen order."""
+    out: dict[str, list[Any]] = {}
+    for part in parts:
+        for rid, series in part.items():
+            out.setdefault(rid, []).append(series)
+    return out
+
+
+def join_commands(parts: Sequence[dict[str, CommandSeries]]) -> dict[str, CommandSeries]:
+    """Each robot's commands of consecutive parts of a file, as `command_series` makes them of all of them."""
+    out = {}
+    for rid, pieces in _by_robot_parts(parts).items():
+        if len(pieces) == 1:
+            out[rid] = pieces[0]
+            continue
+        cols = [
+            np.concatenate([getattr(p, n) for p in pieces]) for n in ("t_ns", "log_ns", "mode", "velocity")
+        ]
+        order = _stable_by(cols[0])
+        if order is not None:
+            cols = [c[order] for c in cols]
+        out[rid] = CommandSeries(*cols)
+    return out
+
+
+def join_status(parts: Sequence[dict[str, StatusSeries]]) -> dict[str, StatusSeries]:
+    """Each robot's statuses of consecutive parts of a file, as `status_series` makes them of all of them."""
+    names = ("t_ns", "log_ns", "state", "mocap_age_ms", "latency_p99_us")
+    out = {}
+    for rid, pieces in _by_robot_parts(parts).items():
+        if len(pieces) == 1:
+            out[rid] = pieces[0]
+            continue
+        cols = [np.concatenate([getattr(p, n) for p in pieces]) for n in names]
+        order = _stable_by(cols[0])
+        if order is not None:
+            cols = [c[order] for c in cols]
+        out[rid] = StatusSeries(
+            *cols,
+            model_sha256=set().union(*(p.model_sha256 for p in pieces)),
+            dropped=max(p.dropped for p in pieces),
+            malformed=max(p.malformed for p in pieces),
+            auth_rejected=max(p.auth_rejected for p in pieces),
+        )
     return out

@@ -183,11 +183,11 @@ class _Inflater:
 
     _AHEAD = 2
 
-    def __init__(self, buf: mmap.mmap, size: int) -> None:
-        self._buf, self._size = buf, size
+    def __init__(self, buf: mmap.mmap, size: int, start: int = len(MCAP_MAGIC)) -> None:
+        self._buf, self._size = buf, size  # size: where the walk stops (the file's end, or a part's)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-inflate")
         self._pending: dict[int, Future[bytes]] = {}
-        self._scan = len(MCAP_MAGIC)  # the next top-level record to look at for chunks
+        self._scan = start  # the next top-level record to look at for chunks
 
     def get(self, body: int, stop: int) -> bytes:
         """The chunk record buf[body:stop] inflated (raises one of _BAD when it is corrupt)."""
@@ -259,41 +259,109 @@ def _chunk_records(inner: bytes, by_channel: dict[int, list[Message]] | None) ->
     return out
 
 
+def _open(path: Path) -> tuple[io.BufferedReader, int]:
+    """The file open for reading, and its size; raises FlightLogError when it is missing or is not MCAP."""
+    try:
+        fh = open(path, "rb")  # noqa: SIM115 - the caller closes it
+    except OSError as exc:
+        raise FlightLogError(f"{path}: {exc.strerror or exc}") from None
+    size = os.fstat(fh.fileno()).st_size
+    if size < len(MCAP_MAGIC) or fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        fh.close()
+        raise FlightLogError(f"{path}: not an MCAP file (its first 8 bytes are not the MCAP magic)")
+    return fh, size
+
+
 def read_records(
     path: str | os.PathLike[str],
     state: ReadState | None = None,
     by_channel: dict[int, list[Message]] | None = None,
+    start: int | None = None,
+    stop: int | None = None,
 ) -> Iterator[Record]:
     """The records of an MCAP file (module docstring), filling `state` as it goes. With `by_channel`, the
     messages are appended to by_channel[channel id] instead of being yielded (for a reader that takes the
     messages of each channel together: cheaper than a loop over them all). Raises FlightLogError when the file
-    is missing or does not start with the MCAP magic, and nothing for a damaged one."""
+    is missing or does not start with the MCAP magic, and nothing for a damaged one.
+
+    `start` and `stop` read a part of the file: the top-level records from byte `start` (a record's first
+    byte, as `record_starts` gives) up to byte `stop` (another one's, or None for the end); a part that stops
+    before the end leaves `state` without footer, and that is no damage."""
     path = Path(path)
-    try:
-        fh = open(path, "rb")  # noqa: SIM115 - closed below, also when the caller stops early
-    except OSError as exc:
-        raise FlightLogError(f"{path}: {exc.strerror or exc}") from None
+    fh, size = _open(path)
     with fh:
-        size = os.fstat(fh.fileno()).st_size
-        if size < len(MCAP_MAGIC) or fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise FlightLogError(f"{path}: not an MCAP file (its first 8 bytes are not the MCAP magic)")
         st = state if state is not None else ReadState(size)
         st.size = size
         buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-        inflater = _Inflater(buf, size)
+        first = len(MCAP_MAGIC) if start is None else start
+        end = size if stop is None else min(stop, size)
+        inflater = _Inflater(buf, end, first)
         try:
-            yield from _walk(buf, st, inflater, by_channel)
+            yield from _walk(buf, st, inflater, by_channel, first, end)
         finally:
             inflater.close()
             buf.close()
 
 
+def record_starts(path: str | os.PathLike[str]) -> list[tuple[int, int]]:
+    """(offset, opcode) of the file's top-level records, by their heads alone (no chunk is read), up to the
+    footer or to the first record the file ends inside of: the offsets a walk over the file visits."""
+    fh, size = _open(Path(path))
+    with fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+        out = []
+        head = _HEAD.unpack_from
+        off = len(MCAP_MAGIC)
+        while off + 9 <= size:
+            opcode, length = head(buf, off)
+            if off + 9 + length > size:
+                break
+            out.append((off, opcode))
+            if opcode == _OP_FOOTER:
+                break
+            off += 9 + length
+        return out
+
+
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length (20), summary start, summary offset start, summary crc
+
+
+def summary_channels(path: str | os.PathLike[str]) -> dict[int, Channel] | None:
+    """The channels of a finished file's summary section (the writer repeats every channel there), None
+    when the file has no footer and closing magic, no summary, or a summary that does not parse."""
+    fh, size = _open(Path(path))
+    with fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+        at = size - len(MCAP_MAGIC) - _FOOTER.size
+        if at < len(MCAP_MAGIC) or buf[size - len(MCAP_MAGIC) :] != MCAP_MAGIC:
+            return None
+        opcode, length, summary, _offsets, _crc = _FOOTER.unpack_from(buf, at)
+        if opcode != _OP_FOOTER or length != _FOOTER.size - 9 or not len(MCAP_MAGIC) <= summary < at:
+            return None
+        out: dict[int, Channel] = {}
+        off = summary
+        try:
+            while off + 9 <= at:
+                opcode, length = _HEAD.unpack_from(buf, off)
+                body, off = off + 9, off + 9 + length
+                if off > at:
+                    return None
+                if opcode == _OP_CHANNEL:
+                    ch = _parse(Channel.read, buf[body:off])
+                    out[ch.id] = ch
+        except _BAD:
+            return None
+        return out
+
+
 def _walk(
-    buf: mmap.mmap, st: ReadState, inflater: _Inflater, by_channel: dict[int, list[Message]] | None
+    buf: mmap.mmap,
+    st: ReadState,
+    inflater: _Inflater,
+    by_channel: dict[int, list[Message]] | None,
+    start: int,
+    size: int,
 ) -> Iterator[Record]:
     head = _HEAD.unpack_from
-    off = st.good_end = len(MCAP_MAGIC)
-    size = st.size
+    off = st.good_end = start
     while off < size:
         if off + 9 > size:
             st.partial = "record header"

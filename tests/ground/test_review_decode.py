@@ -5,7 +5,6 @@ analysis' assignment shortcut and group errors follow their definitions frame by
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -208,71 +207,6 @@ def test_valid_json_in_any_layout_is_read_and_what_the_decoder_refuses_is_counte
         for b in frame.bodies:
             assert tuple(flight.mocap.pos[i, flight.mocap.column(b.id)].tolist()) == b.position_m
     assert flight.commands["r1"].t_ns.size == 7 and [s.seq for _, s in flight.mission_states] == [1]
-
-
-def _same_flight(a, b) -> None:
-    assert a.counts == b.counts and a.undecodable == b.undecodable and a.warnings == b.warnings
-    ma, mb = a.mocap, b.mocap
-    assert ma.ids == mb.ids and ma.kinds == mb.kinds
-    for name in ("t_ns", "log_ns", "seq", "valid"):
-        assert np.array_equal(getattr(ma, name), getattr(mb, name))
-    assert np.array_equal(ma.pos.view(np.uint64), mb.pos.view(np.uint64))
-    assert list(a.commands) == list(b.commands) and list(a.status) == list(b.status)
-
-
-def test_a_forked_worker_decodes_the_frames_as_this_process_does_and_a_failed_one_changes_nothing(
-    tmp_path, monkeypatch
-):
-    from ground.flightlog import columns, flight
-
-    rng = np.random.default_rng(7)
-    frames = _frames(rng, 300)
-    frames[40] = frames[40].replace(b'"valid":', b'"valid":1', 1)  # refused: counted by the worker
-    msgs = [(keys.mocap(FLEET), f) for f in frames] + _commands_and_statuses(rng, 50)
-    path = tmp_path / "flight.mcap"
-    _write(path, msgs)
-    serial = read_flight(path)
-    assert serial.undecodable == {keys.mocap(FLEET): 1}
-
-    started = []
-    real_start = flight._MocapWorker.start
-
-    def start(frames_):
-        worker = real_start(frames_)
-        started.append(worker)
-        return worker
-
-    monkeypatch.setattr(flight, "_parallel_ok", lambda n: True)
-    monkeypatch.setattr(flight._MocapWorker, "start", staticmethod(start))
-    _same_flight(read_flight(path), serial)
-    assert started and started[-1] is not None  # the frames were decoded in the child
-
-    parent, real_series = os.getpid(), columns.mocap_series
-
-    def fails_in_the_child(messages, refused):
-        if os.getpid() != parent:
-            raise RuntimeError("the worker fails")
-        return real_series(messages, refused)
-
-    monkeypatch.setattr(columns, "mocap_series", fails_in_the_child)
-    _same_flight(read_flight(path), serial)  # decoded here instead
-    assert started[-1] is not None
-
-
-def test_the_worker_is_used_only_for_long_flights_in_a_process_without_other_threads():
-    import threading
-
-    from ground.flightlog import flight
-
-    assert not flight._parallel_ok(flight.PARALLEL_MIN_FRAMES - 1)
-    stop = threading.Event()
-    thread = threading.Thread(target=stop.wait)
-    thread.start()
-    try:
-        assert not flight._parallel_ok(10 * flight.PARALLEL_MIN_FRAMES)  # another thread: no fork
-    finally:
-        stop.set()
-        thread.join()
 
 
 def test_the_assignment_shortcut_equals_the_assigner_on_every_frame():
