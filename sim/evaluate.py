@@ -103,7 +103,10 @@ def make_policy(
         return (lambda obs, world: rng.integers(0, 5, size=(world.batch, world.n_robots))), None
     if spec.endswith(".onnx"):
         from onboard.model import PolicyModel
+        from sim.comm_policy import CommModel, is_comm_model
 
+        if is_comm_model(spec):  # MECA-DRL-CommC / CommD: the team exchanges messages step by step
+            return CommModel(spec).policy(seed if sample else None), None
         model = PolicyModel(Path(spec))
         act_rng = np.random.default_rng(seed) if sample else None
 
@@ -121,8 +124,10 @@ def model_preset_warning(policy_spec: str, targets: str | TargetDynamics) -> str
     if not policy_spec.endswith(".onnx"):
         return None
     from onboard.model import PolicyModel
+    from sim.comm_policy import CommModel, is_comm_model
 
-    trained = PolicyModel(Path(policy_spec)).target_escape
+    model = CommModel if is_comm_model(policy_spec) else PolicyModel
+    trained = model(Path(policy_spec)).target_escape
     want = parse_targets(targets).name
     if trained == want:
         return None

@@ -124,7 +124,13 @@ class VecEnv:
     pymunk plant's bases (`sim.plant`, `motor_tau_s`). The position then moves by the exact integral of the
     lagged velocity, and the observed velocity, from which the next MPE update starts, is the lagged one (as
     the onboard agent's `spec.velocity_setpoint` starts from the mocap velocity).
+
+    comm_view (for the communication baselines; "", the default, is the plain per-robot observation):
+    "local" or "global" makes `observations()` return team rows (B, N, pads[0] + 1, ...) of the local
+    (within D^o) or global (no visual radius) observations, `sim.comm_policy.comm_observations`.
     """
+
+    comm_view = ""  # also what an env pickled before the option existed reads
 
     def __init__(
         self,
@@ -140,6 +146,7 @@ class VecEnv:
         paper_pairs: str = "neighbour",
         t_max: int = T_MAX_STEPS,
         robot_lag_s: float | Sequence[float] | np.ndarray = 0.0,
+        comm_view: str = "",
     ) -> None:
         if n_envs < 1 or n_robots < 1 or n_targets < 1 or n_obstacles < 0:
             raise ValueError("need n_envs, n_robots, n_targets >= 1 and n_obstacles >= 0")
@@ -151,6 +158,9 @@ class VecEnv:
             raise ValueError(f"unknown paper_pairs {paper_pairs!r} (expected 'neighbour' or 'all')")
         if t_max < 1:
             raise ValueError(f"t_max must be >= 1 step, got {t_max}")
+        if comm_view not in ("", "local", "global"):
+            raise ValueError(f"unknown comm_view {comm_view!r} (expected '', 'local' or 'global')")
+        self.comm_view = comm_view
         lag = np.broadcast_to(np.asarray(robot_lag_s, dtype=np.float64), (n_envs,)).copy()
         if not np.all(np.isfinite(lag)) or lag.min() < 0.0:
             raise ValueError(f"robot_lag_s must be finite and >= 0, got {robot_lag_s}")
@@ -276,9 +286,22 @@ class VecEnv:
         return np.concatenate(parts, axis=1).astype(np.float32)
 
     def observations(self, idx: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Every robot's observation (B, N, ...) float32, or only of the episodes `idx`."""
+        """Every robot's observation (B, N, ...) float32 (team rows with `comm_view`), or only of the
+        episodes `idx`."""
         w = self._world
         sel = slice(None) if idx is None else idx
+        if self.comm_view:
+            from sim.comm_policy import comm_observations
+
+            return comm_observations(
+                w.robot_pos[sel],
+                w.robot_vel[sel],
+                w.target_pos[sel],
+                w.target_vel[sel],
+                w.obstacle_pos[sel],
+                self.pads,
+                self.comm_view,
+            )
         return build_observations(
             w.robot_pos[sel],
             w.robot_vel[sel],

@@ -118,7 +118,7 @@ class TrainConfig:
     # included, replaces the fresh one before the first stage (the paper's curriculum by model reload, IV-C);
     # the critic and the optimizers start fresh. "": random initialisation.
     init_actor: str = ""
-    arch: str = "rg"  # rg | hrg | gat (paper IV-C ablations)
+    arch: str = "rg"  # rg | hrg | gat (paper IV-C ablations) | commc | commd (IV-A baselines)
     hidden: int = 128  # embedding width (paper IV-B: 128)
     use_entity_velocity: bool = False  # paper's encoders see positions only
     n_envs: int = 128  # parallel episodes
@@ -148,8 +148,8 @@ class TrainConfig:
     )
 
     def __post_init__(self) -> None:
-        if self.arch not in ("rg", "hrg", "gat"):
-            raise ValueError(f"arch must be rg, hrg or gat, got {self.arch!r}")
+        if self.arch not in ("rg", "hrg", "gat", "commc", "commd"):
+            raise ValueError(f"arch must be rg, hrg, gat, commc or commd, got {self.arch!r}")
         # stored by canonical name, so a run keeps its dynamics if an alias is redefined later
         object.__setattr__(self, "targets", parse_targets(self.targets).name)  # ValueError names a bad one
         for team in self.teams:

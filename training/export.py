@@ -147,7 +147,8 @@ def export_onnx(
     imposed: the graph accepts any sizes). verify: run the file in onnxruntime on random observations at twice
     the pads and compare with torch. graph: "reference" exports `Actor.outputs_flat` as written; "fused" the
     same function with fewer ONNX nodes (training/fused.py; arch "rg" only), checked against the reference;
-    "auto" (default): fused where the actor has one.
+    "auto" (default): fused where the actor has one. Arch commc / commd write three files, the encoder at
+    `path` (training/comm_export.py).
     """
     import onnx
 
@@ -158,6 +159,12 @@ def export_onnx(
         raise ValueError(f"pads lacks {missing}")
     if graph not in GRAPHS:
         raise ValueError(f"graph must be one of {GRAPHS}, got {graph!r}")
+    if actor.config.is_comm:  # commc / commd: encoder, round and head files (training/comm_export.py)
+        if graph == "fused":
+            raise ValueError(f"no fused graph for arch {actor.config.arch!r}")
+        from training.comm_export import export_comm_onnx
+
+        return export_comm_onnx(actor, path, pads, train_config, verify=verify)
     if graph == "auto":
         graph = "fused" if supports_fused(actor) else "reference"
     path = Path(path)

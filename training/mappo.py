@@ -24,6 +24,7 @@ import torch
 
 from onboard.errors import ConfigError
 from sim.baseline import NodrlPolicy
+from sim.comm_policy import ARCH_VIEWS
 from sim.vecenv import VecEnv
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.config import TrainConfig, config_from_dict
@@ -84,6 +85,8 @@ class Trainer(PPOMixin, DaggerMixin):
             hidden=cfg.hidden, arch=cfg.arch, use_entity_velocity=cfg.use_entity_velocity
         )
         self.actor = Actor(self.actor_cfg)
+        # the communication baselines read team rows of local or global observations (sim.comm_policy)
+        self.comm_view = ARCH_VIEWS.get(cfg.arch, "")
         if cfg.init_actor:
             init = Path(cfg.init_actor)
             if not init.is_file():
@@ -134,6 +137,7 @@ class Trainer(PPOMixin, DaggerMixin):
             paper_pairs=c.paper_pairs,
             success_criterion=c.success_criterion,
             robot_lag_s=self.stage_lags(stage, c.n_envs, c.seed * 1000 + stage * 17 + seed_offset),
+            comm_view=self.comm_view,
         )
 
     def stage_lags(self, stage: int, n: int, seed: int) -> np.ndarray:
@@ -142,6 +146,22 @@ class Trainer(PPOMixin, DaggerMixin):
         if hi <= 0.0:
             return np.zeros(n)
         return np.random.default_rng([seed, 7]).uniform(0.0, hi, size=n)
+
+    def _team_envs(self, stage: int) -> list[_TeamEnv]:
+        """DAgger's team envs (training.dagger), observed as the actor reads them."""
+        teams = super()._team_envs(stage)
+        if self.comm_view:
+            for team in teams:
+                team.env.comm_view = self.comm_view
+                team.obs = team.env.observations()
+        return teams
+
+    @staticmethod
+    def movement_targets(obs: dict, world_t, world_t1_target: np.ndarray, valid_next: np.ndarray):
+        """PPOMixin.movement_targets; of team rows (B, N, T, ...) it reads member 0, the robot's own view."""
+        if obs["targets"].ndim == 5:
+            obs = {k: v[:, :, 0] for k, v in obs.items()}
+        return PPOMixin.movement_targets(obs, world_t, world_t1_target, valid_next)
 
     # --- acting ------------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -197,6 +217,7 @@ class Trainer(PPOMixin, DaggerMixin):
             targets=self.cfg.targets,
             paper_pairs=self.cfg.paper_pairs,
             success_criterion=self.cfg.success_criterion,
+            comm_view=self.comm_view,
         )
         obs = env.reset()
         done_eps, succ, succ_s, coll = 0, 0, 0, 0

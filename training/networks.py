@@ -30,6 +30,8 @@ Choices the paper leaves open (all written down here):
   what it is), but one GAT runs over the union of visible robots, targets and obstacles (one softmax, no
   per-type graphs, no attention aggregation, no target strategy modeling); h_e = FC([h || e_s]). Robots are
   in that graph because without them a robot could neither avoid nor coordinate with the others.
+- Baselines `commc` / `commd` (MECA-DRL-CommC / CommD, IV-A): graph communication with LSTM set encoders,
+  in training/comm_actor.py; `Actor(config)` builds that actor for them (their inputs are team rows).
 - Critic: "coupled actor-critic": the value head takes the actor's environmental embeddings h_e of all N
   robots (detached by default, so the value loss does not move the actor) and the one-hot id of robot i.
 """
@@ -46,7 +48,11 @@ from torch import nn
 
 from onboard import spec
 
-ARCHS = ("rg", "hrg", "gat")
+COMM_ARCHS = ("commc", "commd")  # training/comm_actor.py
+COMM_SET_ORDERS = ("nearest_last", "nearest_first")
+ARCHS = ("rg", "hrg", "gat", *COMM_ARCHS)
+# ActorConfig fields that only the communication archs read, with their defaults.
+_COMM_FIELDS = {"comm_rounds": 2, "comm_set_order": "nearest_last"}
 CRITIC_INPUTS = ("embeddings", "state")
 # Large negative score for masked entities: exp() of it underflows to exactly 0 next to any real score.
 _NEG_FILL = -1e9
@@ -66,16 +72,30 @@ class ActorConfig:
     """Architecture of the decentralized actor (paper III-B and IV-B)."""
 
     hidden: int = 128  # width of every embedding (128 in IV-B)
-    arch: str = "rg"  # "rg" (MECA-DRL-RG), "hrg" (MECA-DRL-HRG ablation), "gat" (MECA-DRL-GAT ablation)
+    arch: str = "rg"  # "rg" (MECA-DRL-RG), "hrg" (MECA-DRL-HRG ablation), "gat" (MECA-DRL-GAT ablation);
+    # "commc" / "commd" (MECA-DRL-CommC / CommD baselines, training/comm_actor.py)
     use_entity_velocity: bool = False  # False: entity encoders see relative positions only, as the paper
     leaky_relu_slope: float = 0.2  # sigma_0 of eqs. (2) and (3)
     movement_target_frame: bool = False  # True: f5 sees robots relative to target k (not in the paper)
+    comm_rounds: int = 2  # commc / commd: message-passing rounds over the robot graph
+    comm_set_order: str = "nearest_last"  # commc / commd: order the set LSTMs read the entities in
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
             raise ValueError(f"ActorConfig.arch must be one of {ARCHS}, got {self.arch!r}")
         if self.hidden < 1:
             raise ValueError(f"ActorConfig.hidden must be >= 1, got {self.hidden}")
+        if self.is_comm:
+            if self.comm_rounds < 0:
+                raise ValueError(f"ActorConfig.comm_rounds must be >= 0, got {self.comm_rounds}")
+            if self.comm_set_order not in COMM_SET_ORDERS:
+                raise ValueError(
+                    f"ActorConfig.comm_set_order must be one of {COMM_SET_ORDERS}, got {self.comm_set_order!r}"
+                )
+        else:
+            changed = sorted(k for k, v in _COMM_FIELDS.items() if getattr(self, k) != v)
+            if changed:
+                raise ValueError(f"ActorConfig {changed} apply to archs {COMM_ARCHS} only, not {self.arch!r}")
 
     @property
     def entity_dim(self) -> int:
@@ -86,8 +106,18 @@ class ActorConfig:
     def has_movement_model(self) -> bool:
         return self.arch == "rg"
 
+    @property
+    def is_comm(self) -> bool:
+        return self.arch in COMM_ARCHS
+
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """All fields; the comm_* ones only for the communication archs (others hold their defaults), so the
+        other archs' checkpoints and model metadata read as before those fields existed."""
+        data = dataclasses.asdict(self)
+        if not self.is_comm:
+            for key in _COMM_FIELDS:
+                del data[key]
+        return data
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "actor config") -> ActorConfig:
@@ -217,7 +247,18 @@ def _zero_masked(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 class Actor(nn.Module):
-    """Decentralized actor pi_theta: o_i -> 5 action values (paper III-B, Fig. 2)."""
+    """Decentralized actor pi_theta: o_i -> 5 action values (paper III-B, Fig. 2).
+
+    For arch commc / commd, `Actor(config)` returns a `training.comm_actor.CommActor` instead (same
+    interface, team-row inputs), so every place that builds an actor from a config builds those too.
+    """
+
+    def __new__(cls, config: ActorConfig | None = None):
+        if cls is Actor and config is not None and config.is_comm:
+            from training.comm_actor import CommActor
+
+            return CommActor(config)  # not an Actor: Python does not run Actor.__init__ on it
+        return super().__new__(cls)
 
     def __init__(self, config: ActorConfig | None = None) -> None:
         super().__init__()

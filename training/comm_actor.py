@@ -1,0 +1,235 @@
+"""Actors of the communication baselines MECA-DRL-CommC and MECA-DRL-CommD (paper IV-A, after Zhang et al.,
+the paper's reference [17]).
+
+The paper: CommC "adopts a graph communication mechanism, and uses LSTM to process the information of the
+obstacles and targets" and reads global information; CommD is the same except that global information
+cannot be used. Here, per robot i:
+  encoder  h0_i = FC([f(s_i) || LSTM_t(targets of i) || LSTM_o(obstacles of i)]);
+  rounds   for r = 1..comm_rounds: m_ji = ReLU(W_h h_j + W_p (s_j - s_i)[:D] + b) from every robot j whose
+           message reaches i, a_i = mean_j m_ji (0 with none), h_i <- GRU(a_i, h_i);
+  head     logits_i = MLP(h_i) over the 5 discrete actions; h_i is also the embedding the critic reads.
+CommC reads every entity (no visual radius) and every robot talks to every robot; CommD reads the entities
+within D^o (the plain observation) and talks only to the robots within D^o (sim/comm_policy.py holds the
+rule and the observations). There is no target movement model (as hrg / gat).
+
+Inputs are team rows (`sim.comm_policy.team_view`): every observation key has a member axis before its own
+axes, member 0 is the robot itself, so one row holds what the team's messages are computed from and the
+trainer's shuffled minibatches of single robots stay valid. The row's output is member 0's.
+
+Choices the paper leaves open (ActorConfig fields where they are switches):
+- `comm_rounds` = 2: information travels two hops (a neighbour relays what its neighbours see), the usual
+  depth of graph communication policies; one GRU cell and one message map shared by all rounds (so one round
+  model is exported, and the rounds can be changed without new parameters).
+- Widths: every FC, LSTM and GRU is `hidden` wide (128 in IV-B); f and the encoder FC use ReLU.
+- LSTM order (`comm_set_order`): "nearest_last" (default) reads the visible entities from the farthest to
+  the nearest, so the nearest (most urgent to avoid or encircle) enters last and is the least washed out by
+  the forget gate (as in LSTM crowd-navigation policies, Everett et al. 2018, GA3C-CADRL); the order is
+  sorted here from the slots' relative positions, so it does not depend on the slot order. "nearest_first"
+  is the other. The embedding of a type with no visible entity is 0; masked slots never reach the output.
+- The message carries the sender's hidden state and its state relative to the receiver ([p_j - p_i], plus
+  [v_j - v_i] with `use_entity_velocity`, as the other archs' robot encoders), so robots can avoid each other
+  although the encoder reads no robot set: the robots enter through communication only.
+- Who talks to whom: `comm_adjacency` (the rule of sim/comm_policy.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+
+import torch
+from torch import nn
+
+from onboard import spec
+from training.networks import _POLICY_OUT_GAIN, COMM_ARCHS, COMM_SET_ORDERS, ActorConfig, ActorOutputs, _mlp
+
+_MASKED_KEY = -1e9  # sort key of masked slots: after every visible one
+
+
+def comm_adjacency(ego: torch.Tensor, robots_mask: torch.Tensor, local: bool) -> torch.Tensor:
+    """(..., T, 4) egos and (..., T, R) robot masks of team members -> (..., T, T) bool, [a, b]: b reaches a.
+
+    Both members see at least one robot (padded members see none) and, when `local`, their float32 ego
+    positions lie within D^o; never a member to itself. `sim.comm_policy.neighbour_mask` in numpy.
+    """
+    present = robots_mask.amax(dim=-1) > 0.5
+    t = ego.shape[-2]
+    eye = torch.eye(t, dtype=torch.bool, device=ego.device)
+    adj = present.unsqueeze(-1) & present.unsqueeze(-2) & ~eye
+    if local:
+        dx = ego[..., None, :, 0] - ego[..., :, None, 0]  # [a, b]: p_b - p_a
+        dy = ego[..., None, :, 1] - ego[..., :, None, 1]
+        adj = adj & (torch.sqrt(dx * dx + dy * dy) <= spec.VISUAL_RADIUS_M)
+    return adj
+
+
+class SetLSTM(nn.Module):
+    """LSTM over the visible entities of a padded set, in order of distance; its hidden state after the last.
+
+    x (M, E, F) with the relative position in x[..., :2], mask (M, E) bool -> (M, H); 0 where none is visible.
+    The visible entities are sorted to the front (farthest first for nearest_last), the LSTM runs over all E
+    steps and the output after the last visible one is read, so masked steps come after it and never count.
+    """
+
+    def __init__(self, in_dim: int, hidden: int, nearest_last: bool) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.nearest_last = nearest_last
+        self.lstm = nn.LSTM(in_dim, hidden, batch_first=True)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        if x.shape[-2] == 0:
+            return x.new_zeros(x.shape[0], self.hidden)
+        x = torch.where(mask.unsqueeze(-1), x, torch.zeros_like(x))
+        dist = torch.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
+        key = torch.where(mask, dist if self.nearest_last else -dist, torch.full_like(dist, _MASKED_KEY))
+        order = torch.argsort(key, dim=-1, descending=True)
+        xs = torch.gather(x, 1, order.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+        out, _ = self.lstm(xs)  # (M, E, H)
+        n = mask.to(torch.int64).sum(dim=-1)
+        last = (n - 1).clamp(min=0).view(-1, 1, 1).expand(-1, 1, self.hidden)
+        h = torch.gather(out, 1, last).squeeze(1)
+        return torch.where((n > 0).unsqueeze(-1), h, torch.zeros_like(h))
+
+
+class CommActor(nn.Module):
+    """Decentralized actor of MECA-DRL-CommC / CommD: team rows -> member 0's action values (module docstring).
+
+    Built by `training.networks.Actor(config)` for arch commc / commd, and used by the trainer as an Actor
+    (outputs, forward, embed, policy_parameters, movement_parameters).
+    """
+
+    def __init__(self, config: ActorConfig) -> None:
+        super().__init__()
+        if config.arch not in COMM_ARCHS:
+            raise ValueError(f"CommActor needs arch in {COMM_ARCHS}, got {config.arch!r}")
+        self.config = cfg = config
+        self.local = cfg.arch == "commd"
+        H, D = cfg.hidden, cfg.entity_dim
+        last = cfg.comm_set_order == "nearest_last"
+        # Encoder: own state, the target set and the obstacle set -> h0.
+        self.f_ego = _mlp([spec.EGO_DIM, H], last_activation=True)
+        self.lstm_t = SetLSTM(D, H, last)
+        self.lstm_o = SetLSTM(spec.OBSTACLE_FEAT_DIM, H, last)
+        self.fc_h0 = _mlp([3 * H, H], last_activation=True)
+        # One round: message map on [h_j || s_j - s_i] (as two linear maps, so h_j is mapped once per sender),
+        # mean over the senders, GRU update (written out, so that it exports to plain ONNX ops).
+        self.msg_h = nn.Linear(H, H)
+        self.msg_rel = nn.Linear(D, H, bias=False)
+        self.gru_x = nn.Linear(H, 3 * H)
+        self.gru_h = nn.Linear(H, 3 * H)
+        self.policy_head = _mlp([H, H, spec.N_ACTIONS], last_activation=False)
+        with torch.no_grad():
+            self.policy_head[-1].weight.mul_(_POLICY_OUT_GAIN)
+            self.policy_head[-1].bias.zero_()
+
+    # --- parameter groups (no movement model) ---------------------------------------------------------------
+    def movement_parameters(self) -> Iterator[nn.Parameter]:
+        return iter(())
+
+    def policy_parameters(self) -> Iterator[nn.Parameter]:
+        return self.parameters()
+
+    # --- the three parts of one robot's step (exported one by one: training/comm_export.py) ----------------
+    def encode(
+        self,
+        ego: torch.Tensor,
+        targets: torch.Tensor,
+        targets_mask: torch.Tensor,
+        obstacles: torch.Tensor,
+        obstacles_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """A robot's own observation (M, ...) -> its initial hidden state h0 (M, H)."""
+        D = self.config.entity_dim
+        e_s = self.f_ego(ego)
+        h_t = self.lstm_t(targets[..., :D], targets_mask > 0.5)
+        h_o = self.lstm_o(obstacles, obstacles_mask > 0.5)
+        return self.fc_h0(torch.cat([e_s, h_t, h_o], dim=-1))
+
+    def round_update(
+        self,
+        hidden: torch.Tensor,
+        ego: torch.Tensor,
+        neighbour_hidden: torch.Tensor,
+        neighbour_ego: torch.Tensor,
+        neighbour_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """One round for receivers (..., H), (..., 4) from senders (..., S, H), (..., S, 4), mask (..., S)."""
+        return self._update(hidden, ego, self.msg_h(neighbour_hidden), neighbour_ego, neighbour_mask > 0.5)
+
+    def head(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.policy_head(hidden)
+
+    def _update(self, hidden, ego, sent, sender_ego, mask: torch.Tensor) -> torch.Tensor:
+        """The round after the senders' W_h h_j + b (`sent`, (..., S, H) or broadcastable to it)."""
+        D = self.config.entity_dim
+        rel = (sender_ego - ego.unsqueeze(-2))[..., :D]  # s_j - s_i
+        msg = torch.relu(sent + self.msg_rel(rel))
+        msg = torch.where(mask.unsqueeze(-1), msg, torch.zeros_like(msg))
+        count = mask.to(msg.dtype).sum(dim=-1, keepdim=True)
+        agg = msg.sum(dim=-2) / count.clamp(min=1.0)
+        return self._gru(agg, hidden)
+
+    def _gru(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """torch.nn.GRUCell's update, h' = (1 - z) n + z h."""
+        xr, xz, xn = self.gru_x(x).chunk(3, dim=-1)
+        hr, hz, hn = self.gru_h(h).chunk(3, dim=-1)
+        r = torch.sigmoid(xr + hr)
+        z = torch.sigmoid(xz + hz)
+        n = torch.tanh(xn + r * hn)
+        return (1.0 - z) * n + z * h
+
+    # --- the actor interface of training.networks.Actor -----------------------------------------------------
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        return self.outputs(obs).logits
+
+    def embed(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        return self.outputs(obs).embedding
+
+    def predict_targets(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        raise ValueError(f"arch {self.config.arch!r} has no target movement model")
+
+    def outputs(self, obs: Mapping[str, torch.Tensor]) -> ActorOutputs:
+        """Team rows with any leading batch dims (..., T, ...) -> member 0's logits and hidden state."""
+        lead = obs["ego"].shape[:-2]
+        flat = [obs[k].reshape(-1, *obs[k].shape[len(lead) :]) for k in spec.OBS_KEYS]
+        out = self.outputs_flat(*flat)
+        return ActorOutputs(
+            out.logits.reshape(*lead, spec.N_ACTIONS), out.embedding.reshape(*lead, self.config.hidden), None
+        )
+
+    def outputs_flat(
+        self,
+        ego: torch.Tensor,
+        robots: torch.Tensor,
+        robots_mask: torch.Tensor,
+        targets: torch.Tensor,
+        targets_mask: torch.Tensor,
+        obstacles: torch.Tensor,
+        obstacles_mask: torch.Tensor,
+    ) -> ActorOutputs:
+        """Team rows with one batch dim (M, T, ...), positional in `spec.OBS_KEYS` order."""
+        m, t = ego.shape[:2]
+        h = self.encode(
+            ego.reshape(m * t, -1),
+            targets.reshape(m * t, *targets.shape[2:]),
+            targets_mask.reshape(m * t, *targets_mask.shape[2:]),
+            obstacles.reshape(m * t, *obstacles.shape[2:]),
+            obstacles_mask.reshape(m * t, *obstacles_mask.shape[2:]),
+        ).reshape(m, t, -1)
+        adj = comm_adjacency(ego, robots_mask, self.local)  # (M, T, T)
+        rounds = self.config.comm_rounds
+        h_self = h[:, 0]
+        for r in range(rounds):
+            # Only member 0's state is read after the last round: that round updates member 0 alone.
+            last = r == rounds - 1
+            recv = slice(0, 1) if last else slice(None)
+            sent = self.msg_h(h).unsqueeze(-3)  # (M, 1, T, H): each sender mapped once
+            h_new = self._update(h[:, recv], ego[:, recv], sent, ego.unsqueeze(-3), adj[:, recv])
+            if last:
+                h_self = h_new[:, 0]
+            else:
+                h = h_new
+        return ActorOutputs(self.head(h_self), h_self, None)
+
+
+__all__ = ["COMM_ARCHS", "COMM_SET_ORDERS", "CommActor", "SetLSTM", "comm_adjacency"]
