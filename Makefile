@@ -18,5 +18,9 @@ demo: $(BIN)/meca
 lint: $(BIN)/meca
 	$(BIN)/ruff check .
 
+# The suite runs on every CPU (pytest-xdist; most tests wait on processes and sockets, so two workers on two
+# cores halve it); `make test PYTEST_WORKERS=0` runs it in one process.
+PYTEST_WORKERS ?= auto
+
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal
