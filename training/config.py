@@ -228,15 +228,34 @@ def _convert(tp, value, path: str, src: str):
     return value
 
 
-def load_train_config(path: str | Path, overrides: dict | None = None) -> TrainConfig:
-    """Load a TrainConfig from YAML; `overrides` (dotted keys not supported: top-level only) win."""
-    path = Path(path)
+def _config_data(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """A config file's keys, on top of those of the file its `base:` key names (a path relative to the file's
+    folder; bases may chain). The top-level keys of the file replace the base's, whole (a `stages` list
+    replaces the base's list)."""
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except FileNotFoundError:
         raise ConfigError(f"{path}: file not found") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: YAML syntax error: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: base: expected the path of another config file, got {base!r}")
+    base_path = (path.parent / base).resolve()
+    if base_path in seen or base_path == path.resolve():
+        raise ConfigError(f"{path}: base: {base} includes itself")
+    return {**_config_data(base_path, (*seen, path.resolve())), **data}
+
+
+def load_train_config(path: str | Path, overrides: dict | None = None) -> TrainConfig:
+    """Load a TrainConfig from YAML (with its `base:` file's keys under it, `_config_data`); `overrides`
+    (dotted keys not supported: top-level only) win."""
+    path = Path(path)
+    data = _config_data(path)
     if overrides:
         data = {**data, **overrides}
     return _build(TrainConfig, data, "", str(path))

@@ -68,3 +68,37 @@ def test_the_research_manifest_lists_every_research_model_by_its_sha256():
     assert {e["file"] for e in entries} == {str(p.relative_to(RECORDS)) for p in RECORDS.glob("*/model.onnx")}
     for e in entries:
         assert file_sha256(RECORDS / e["file"]) == e["sha256"], e["name"]
+
+
+STUDY = REPO / "training" / "study"
+
+
+@pytest.mark.parametrize("arch", ["hrg", "gat", "commc", "commd"])
+def test_every_study_method_is_the_fleet_recipe_with_its_own_arch_and_warm_start(arch):
+    import dataclasses
+
+    for phase, recipe in (("-dagger", "meca_rg_dagger.yaml"), ("", "meca_rg.yaml")):
+        cfg = load_train_config(STUDY / f"{arch}{phase}.yaml")
+        want = load_train_config(DEPLOY / "train" / recipe)
+        assert cfg.arch == arch and cfg.torch_threads == 1
+        same = {"arch": want.arch, "torch_threads": want.torch_threads, "init_actor": want.init_actor}
+        assert dataclasses.replace(cfg, **same) == want  # seeds, stages, budgets: the fleet model's
+        if not phase:
+            assert cfg.init_actor == f"training/models/study_{arch}_dagger/final.pt"
+
+
+def test_a_base_file_lies_under_a_config_and_a_loop_of_bases_is_refused(tmp_path):
+    from onboard.errors import ConfigError
+
+    (tmp_path / "base.yaml").write_text("seed: 3\nhidden: 64\nstages:\n  - {target_speed: 0.4, updates: 2}\n")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "run.yaml").write_text("base: ../base.yaml\nhidden: 32\n")
+    cfg = load_train_config(tmp_path / "sub" / "run.yaml")
+    assert (cfg.seed, cfg.hidden, cfg.stages[0].updates) == (3, 32, 2)
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    with pytest.raises(ConfigError, match="includes itself"):
+        load_train_config(tmp_path / "a.yaml")
+    (tmp_path / "c.yaml").write_text("base: missing.yaml\n")
+    with pytest.raises(ConfigError, match="missing.yaml: file not found"):
+        load_train_config(tmp_path / "c.yaml")
