@@ -85,7 +85,7 @@ def _gc_paused():
     Reading a 10-minute flight allocates about a million containers (message tuples, decoded frames, their
     bodies' tuples, the column lists), none of them in a reference cycle: refcounting frees all of them and
     the collector finds nothing, but it runs a pass every 700 allocations and, as the heap grows, full passes
-    over everything allocated so far (about 0.6 s of a 3.5 s read, `meca bench review` on a 2-core VM)."""
+    over everything allocated so far: a sixth of the read's time, timed on the 10-minute benchmark flight."""
     was_on = gc.isenabled()
     gc.disable()
     try:
