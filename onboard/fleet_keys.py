@@ -1,4 +1,5 @@
-"""`meca keys new PATH`: a new fleet key, written so that only its owner can read it.
+"""`meca keys new PATH`: a new fleet key, written so that only its owner can read it; `meca keys acl`: the
+zenoh router config with access control per robot (onboard.acl).
 
 The key is 32 random bytes (`secrets.token_bytes`) in hex on one line, after a comment saying what it is, in
 the format `onboard.config.fleet_key` reads. The file is created with mode 0600 (no group or other access,
@@ -56,12 +57,40 @@ def _keys_new(args: argparse.Namespace) -> int:
     return 0
 
 
+def _keys_acl(args: argparse.Namespace) -> int:
+    from onboard import acl
+    from onboard.config import load_fleet
+
+    fleet = load_fleet(args.fleet)
+    plant = None if args.plant is None else args.plant == "yes"
+    config_path, subjects_path = acl.write_acl(
+        fleet,
+        Path(args.out),
+        force=args.force,
+        plant=plant,
+        listen=tuple(args.listen or acl.DEFAULT_LISTEN),
+        ca=args.ca,
+        cert=args.cert,
+        key=args.key,
+    )
+    names = acl.subjects(fleet, plant)
+    print(
+        f"{config_path}: zenoh router config, mutual TLS, deny by default, {len(names)} client certificates"
+    )
+    print(f"{subjects_path}: the certificate subjects to issue ({', '.join(s.common_name for s in names)})")
+    print(f"run it with: meca router --zenoh {config_path}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.HelpFormatter]) -> None:
     keys = sub.add_parser(
         "keys",
-        help="make a fleet key",
+        help="make a fleet key, or the zenoh router's access control per robot",
         formatter_class=formatter_class,
-        description="Fleet keys: the HMAC-SHA256 key that signs mission commands.",
+        description=(
+            "Fleet keys: the HMAC-SHA256 key that signs mission commands (keys new), and the zenoh router\n"
+            "config that gives each robot's certificate the right to publish its own keys only (keys acl)."
+        ),
     )
     ks = keys.add_subparsers(dest="keys_command", required=True, metavar="COMMAND")
     new = ks.add_parser(
@@ -77,3 +106,70 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
     new.add_argument("path", metavar="PATH", help="the key file to write")
     new.add_argument("--force", action="store_true", help="replace an existing file")
     new.set_defaults(func=_keys_new)
+    _register_acl(ks, formatter_class)
+
+
+def _register_acl(ks: argparse._SubParsersAction, formatter_class: type[argparse.HelpFormatter]) -> None:
+    from onboard import acl as acl_defaults
+    from onboard.commands import DEFAULT_FLEET
+
+    acl = ks.add_parser(
+        "acl",
+        help="write a zenoh router config with mutual TLS and access control per robot",
+        formatter_class=formatter_class,
+        description=(
+            "From the fleet file, write OUT/router-acl.json5, a zenoh router config that listens on TLS only,\n"
+            "requires a client certificate signed by the lab CA, and denies whatever it does not allow, and\n"
+            "OUT/subjects.txt, the certificate subjects a lab CA must issue. Certificate common names:\n"
+            "  <fleet>-<robot id>  a robot: publishes meca/<fleet>/robot/<id>/** and its liveliness token only;\n"
+            "                      hears mocap, mission and its own robot keys\n"
+            "  <fleet>-ground      the ground station: publishes mocap, mission, ground/** and plant/control;\n"
+            "                      hears everything of the fleet\n"
+            "  <fleet>-plant       the simulated plant (backend sim): publishes plant/mocap_raw and\n"
+            "                      plant/truth; hears the robot commands, mission state and plant control\n"
+            "A certificate with any other name connects but can neither publish nor subscribe. The router\n"
+            "does not see processes that talk to each other without it (peers, loopback): mission commands\n"
+            "are signed for that. Existing files are kept unless --force."
+        ),
+        epilog=(
+            "example:\n"
+            "  meca keys acl --fleet deploy/fleet-lab.yaml --out /etc/meca/zenoh \\\n"
+            "      --ca /etc/meca/tls/ca.pem --cert /etc/meca/tls/router.pem --key /etc/meca/tls/router.key\n"
+            "  meca router --zenoh /etc/meca/zenoh/router-acl.json5"
+        ),
+    )
+    acl.add_argument(
+        "--fleet", default=DEFAULT_FLEET, metavar="PATH", help="fleet file (default: %(default)s)"
+    )
+    acl.add_argument("--out", required=True, metavar="DIR", help="folder to write the two files to")
+    acl.add_argument(
+        "--ca",
+        default=acl_defaults.DEFAULT_CA,
+        metavar="PATH",
+        help="the lab CA certificate (PEM) that client certificates must chain to (default: %(default)s)",
+    )
+    acl.add_argument(
+        "--cert",
+        default=acl_defaults.DEFAULT_CERT,
+        metavar="PATH",
+        help="the router's certificate (PEM), named for the host clients connect to (default: %(default)s)",
+    )
+    acl.add_argument(
+        "--key",
+        default=acl_defaults.DEFAULT_KEY,
+        metavar="PATH",
+        help="the router's private key (PEM) (default: %(default)s)",
+    )
+    acl.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"a TLS endpoint to listen on, repeatable (default: {acl_defaults.DEFAULT_LISTEN[0]})",
+    )
+    acl.add_argument(
+        "--plant",
+        choices=("yes", "no"),
+        help="give a simulated plant its certificate (default: yes under backend sim, no under real)",
+    )
+    acl.add_argument("--force", action="store_true", help="replace existing files")
+    acl.set_defaults(func=_keys_acl)

@@ -77,6 +77,7 @@ ONBOARD_ONLY = {
     ("config", "check"),
     ("init",),
     ("keys", "new"),
+    ("keys", "acl"),
     ("router",),
     ("onboard",),
     ("bench", "onboard"),
