@@ -26,15 +26,29 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 HIL_FIXTURES = frozenset({"hil_flights"})
 
 
+# Tests that load every core for seconds (torch training on two threads, 10 robots at 100 Hz for a minute).
+# With pytest-xdist (`make test`, `--dist loadgroup`) they and the HIL runs share one worker, so no two of them
+# run at once: a HIL run's latency bounds then hold beside the light tests of the other worker.
+HEAVY_FILES = ("tests/training/test_mappo.py",)
+HEAVY_TESTS = frozenset(
+    {
+        "tests/ground/test_recorder.py::test_ten_robots_status_and_mocap_at_100_hz_for_60_s_are_all_recorded_and_valid"
+    }
+)
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Mark the tests of HIL_FIXTURES `hil`, and every `hil` test `slow` too (pyproject.toml registers both),
-    so that `-m "not slow"` leaves every HIL run out."""
+    so that `-m "not slow"` leaves every HIL run out; put the HIL and heavy tests in one xdist group."""
     for item in items:
         uses_hil = HIL_FIXTURES.intersection(getattr(item, "fixturenames", ()))
         if uses_hil and not item.get_closest_marker("hil"):
             item.add_marker(pytest.mark.hil)
         if item.get_closest_marker("hil") and not item.get_closest_marker("slow"):
             item.add_marker(pytest.mark.slow)
+        path = item.nodeid.split("::", 1)[0]
+        if item.get_closest_marker("hil") or path in HEAVY_FILES or item.nodeid in HEAVY_TESTS:
+            item.add_marker(pytest.mark.xdist_group("heavy"))
 
 
 def free_port() -> int:
