@@ -16,6 +16,9 @@ backend: sim
 auth:
   key_file: keys/dev.key
   key_env: MECA_FLEET_KEY
+  # Robot commands and statuses carry an HMAC-SHA256 under the robot's own key: "derived" from the fleet key
+  # here (keeps out whoever lacks it), or a folder of <robot id>.key files (`meca keys robots`).
+  robot_keys: derived
 
 # Zenoh session config of each role. Loopback peers for the single-machine demo and the tests;
 # fleet-lab.yaml shows a ground-station router with robots as clients.

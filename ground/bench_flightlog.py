@@ -115,7 +115,13 @@ def synthesize_flight(
         bodies = [body(rid[j], "robot", rp[i, j], vel[i, j], bool(valid[i, j])) for j in range(n)]
         bodies += [body(tid[j], "target", tp[i, j], tvel[i, j]) for j in range(k)]
         bodies += [body(oid[j], "obstacle", o_pos[j], (0.0, 0.0)) for j in range(2)]
-        obj = {"bodies": bodies, "seq": int(i), "t_ns": int(t_ns[i]), "v": protocol.PROTOCOL_VERSION}
+        obj = {
+            "bodies": bodies,
+            "seq": int(i),
+            "source": "bench",
+            "t_ns": int(t_ns[i]),
+            "v": protocol.PROTOCOL_VERSION,
+        }
         out.append((int(t_ns[i]) + 1_500_000, mocap_key, dumps(obj), int(t_ns[i])))
     radii = {**dict.fromkeys(rid, spec.ROBOT_RADIUS_M), **dict.fromkeys(tid, spec.TARGET_RADIUS_M)}
     radii.update(dict.fromkeys(oid, spec.OBSTACLE_RADIUS_M))
@@ -127,7 +133,7 @@ def synthesize_flight(
             ]
             bodies += [protocol.MocapBody(tid[j], "target", tp[i, j], tvel[i, j], True) for j in range(k)]
             bodies += [protocol.MocapBody(oid[j], "obstacle", o_pos[j], (0.0, 0.0), True) for j in range(2)]
-            frames[i] = protocol.MocapFrame(i, int(t_ns[i]), tuple(bodies))
+            frames[i] = protocol.MocapFrame(i, int(t_ns[i]), tuple(bodies), source="bench")
         return frames[i]
 
     # Mission control as the ground runs it: ARMED for 1 s, then RUNNING, judged once per policy period on the
@@ -372,7 +378,9 @@ def _bench_traffic(fleet: str, n_messages: int, n_robots: int = 10) -> list[tupl
         ]
         bodies += [protocol.MocapBody(f"t{k}", "target", (0.5 * k, 0.0), (0.0, 0.2), True) for k in (1, 2)]
         bodies += [protocol.MocapBody(f"o{k}", "obstacle", (-0.5, 0.4 * k), None, True) for k in (1, 2)]
-        out.append((keys.mocap(fleet), protocol.encode(protocol.MocapFrame(tick, t, tuple(bodies)))))
+        out.append(
+            (keys.mocap(fleet), protocol.encode(protocol.MocapFrame(tick, t, tuple(bodies), source="bench")))
+        )
         for r in robots:
             status = protocol.RobotStatus(tick, t, r, "RUNNING", 3.0, 800.0, 1500.0, 0, 0, 0, "")
             out.append((keys.robot_status(fleet, r), protocol.encode(status)))

@@ -39,7 +39,10 @@ only when selected).
 from __future__ import annotations
 
 import math
+import os
 import queue
+import re
+import socket
 import threading
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -60,6 +63,13 @@ if TYPE_CHECKING:
 MOTIONCAPTURE_INSTALL = "pip install motioncapture"
 RATE_MIN_SPAN_NS = 200_000_000  # the rate is measured over at least 0.2 s of frames
 MIN_GATE_SPEED_MPS = 0.05  # static targets (target_max_speed_mps = 0) still get a small gate for noise
+
+
+def bridge_source_id() -> str:
+    """This process's id as a mocap source (MocapFrame.source): "bridge:<host>:<pid>", the host name's
+    characters that an id cannot hold replaced by "-". Agents hold when two sources publish at once."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64].lstrip("_.-") or "host"
+    return f"bridge:{host}:{os.getpid()}"
 
 
 class MotionCaptureMissing(MecaError):
@@ -143,15 +153,19 @@ class BridgeStats:
 
 
 class MocapBridge:
-    """Turns raw frames into MocapFrames (pure: no zenoh, no clock; `process` is called from one thread)."""
+    """Turns raw frames into MocapFrames (pure: no zenoh, no clock; `process` is called from one thread).
+
+    source_id: the frames' `source` (default `bridge_source_id()`, this process's)."""
 
     def __init__(
         self,
         specs: Mapping[str, BodySpec],
         obstacles: tuple[MocapBody, ...] = (),
         params: BridgeParams | None = None,
+        source_id: str | None = None,
     ) -> None:
         self.specs = dict(specs)
+        self.source_id = bridge_source_id() if source_id is None else source_id  # MocapFrame.source
         self.obstacles = tuple(obstacles)
         self.params = params or BridgeParams()
         self.stats = BridgeStats()
@@ -199,7 +213,7 @@ class MocapBridge:
                 self._missing(name, spec, track)
             out.append(self._body(spec, track, raw.t_ns))
         self.stats.frames_out += 1
-        return MocapFrame(raw.seq, raw.t_ns, (*out, *self.obstacles))
+        return MocapFrame(raw.seq, raw.t_ns, (*out, *self.obstacles), source=self.source_id)
 
     def _update(self, name: str, spec: BodySpec, z: tuple[float, float], t_ns: int) -> None:
         p = self.params

@@ -6,7 +6,9 @@ Only the standard library is imported here; each handler imports what it needs (
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
+import sys
 from pathlib import Path
 
 SOURCE_CHOICES = ("sim", "replay", "mock", "motioncapture")  # ground.bridge.SOURCES (a test keeps them equal)
@@ -229,10 +231,29 @@ def _ground(args: argparse.Namespace) -> int:
         return GroundStation(fleet, mission, key, zs, clock, options, record_metadata=meta).run()
 
 
+def _estop_keys(fleet, allow_dev: bool) -> tuple[bytes, bytes | None]:
+    """The key an e-stop is signed with, and the fleet key for checking confirmations: the fleet key for
+    both when it can be read; else the fleet's e-stop-only key (auth.estop_key_file / estop_key_env), with
+    a line on stderr, and no fleet key. Raises the fleet key's ConfigError when neither exists."""
+    from onboard.config import estop_key, fleet_key
+    from onboard.errors import ConfigError
+
+    try:
+        key = fleet_key(fleet, allow_dev=allow_dev)
+        return key, key
+    except ConfigError as exc:
+        stop_key = estop_key(fleet)
+        if stop_key is None:
+            raise
+        print(f"estop: {exc}; signing with the e-stop key instead", file=sys.stderr)
+        return stop_key, None
+
+
 def _mission(args: argparse.Namespace) -> int:
     from ground.station import operator_command, report_json
     from onboard.clock import clock_from_env
     from onboard.config import check_compatible, fleet_key, load_fleet, load_mission
+    from onboard.errors import ConfigError
 
     fleet = load_fleet(args.fleet)
     mission = None
@@ -241,7 +262,14 @@ def _mission(args: argparse.Namespace) -> int:
         # mission file must never keep an e-stop from going out.
         mission = load_mission(args.mission)
         check_compatible(fleet, mission)
-    key = None if args.action == "status" else fleet_key(fleet, allow_dev=args.dev)
+    key = status_key = None
+    if args.action == "estop":
+        key, status_key = _estop_keys(fleet, args.dev)
+    elif args.action != "status":
+        key = status_key = fleet_key(fleet, allow_dev=args.dev)
+    else:
+        with contextlib.suppress(ConfigError):  # statuses are checked where the key is at hand
+            status_key = fleet_key(fleet, allow_dev=True)
     clock = clock_from_env()
     with _open(args, fleet.zenoh.ground) as zs:
         text = io.StringIO()
@@ -257,6 +285,7 @@ def _mission(args: argparse.Namespace) -> int:
             timeout_s=max(args.timeout, args.gather),
             repeat_s=getattr(args, "repeat", 1.0),
             out=text,
+            status_key=status_key,
         )
     if args.action == "status" and any(h.health == "lost" for h in report.robots.values()):
         rc = 1  # the exit code the help states: a lost robot did not answer

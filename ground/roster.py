@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 from onboard import keys, protocol
 from onboard.clock import Clock
 from onboard.protocol import MissionState, RobotStatus, WireError
+from onboard.robot_auth import RobotVerifier
 
 if TYPE_CHECKING:
     import zenoh
@@ -84,6 +85,7 @@ class _Robot:
 @dataclass
 class RosterCounters:
     malformed: int = 0  # status payloads that failed to decode
+    unauthenticated: int = 0  # statuses that failed their MAC check (forged, unsigned, replayed): ignored
     unknown: set[str] = field(default_factory=set)  # robot ids heard that are not in the fleet
 
 
@@ -197,11 +199,21 @@ class FleetWatch:
     """
 
     def __init__(
-        self, session: zenoh.Session, fleet: str, roster: Roster, clock: Clock, mission_state: bool = False
+        self,
+        session: zenoh.Session,
+        fleet: str,
+        roster: Roster,
+        clock: Clock,
+        mission_state: bool = False,
+        verifier: RobotVerifier | None = None,
     ) -> None:
         import zenoh
 
         self.fleet = fleet
+        # With a verifier, only statuses with a valid MAC under their robot's key count (onboard.robot_auth):
+        # a forged ESTOP status can't confirm an e-stop, a forged RUNNING can't hide a lost robot.
+        self.verifier = verifier
+        self.last_rejection = ""
         self.roster = roster
         self._clock = clock
         self._queue: queue.SimpleQueue[tuple[str, str, bytes | None, int]] = queue.SimpleQueue()
@@ -252,6 +264,13 @@ class FleetWatch:
                 except (WireError, keys.KeyExprError):
                     self.roster.counters.malformed += 1
                     continue
+                if self.verifier is not None and msg.robot_id in self.verifier.keys:
+                    try:
+                        self.verifier.verify(payload or b"", msg.robot_id)
+                    except WireError as exc:
+                        self.roster.counters.unauthenticated += 1
+                        self.last_rejection = str(exc)
+                        continue
                 self.roster.status(msg, t_ns)
             else:
                 try:

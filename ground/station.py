@@ -47,7 +47,8 @@ from ground.roster import FleetWatch, RobotHealth, Roster
 from onboard import keys
 from onboard.clock import Clock
 from onboard.errors import ConfigError
-from onboard.protocol import MissionSigner, MissionState, MissionVerifier, WireError, encode
+from onboard.protocol import MissionSigner, MissionState, MissionVerifier, RobotStatus, WireError, encode
+from onboard.robot_auth import RobotKeys, RobotVerifier
 
 if TYPE_CHECKING:
     import zenoh
@@ -80,6 +81,15 @@ def mission_publisher(session: zenoh.Session, fleet: str) -> Any:
         priority=zenoh.Priority.REAL_TIME,
         express=True,
     )
+
+
+def status_verifier(fleet: FleetConfig, key: bytes | None, clock: Clock) -> RobotVerifier | None:
+    """The check of the robots' statuses under their robot keys (onboard.robot_auth); None when they cannot
+    be had: keys derived from the fleet key, and no fleet key (`key` None)."""
+    if key is None and fleet.auth.robot_keys == "derived":
+        return None
+    keys_ = RobotKeys.load(fleet.auth.robot_keys, key or b"", fleet.robot_ids)
+    return RobotVerifier(RobotStatus, keys_, clock=clock.now_ns)
 
 
 @dataclass(frozen=True)
@@ -147,6 +157,7 @@ class GroundStation:
         self.bridge = MocapBridge(body_specs(fleet, mission), obstacle_bodies(mission))
         self.signer = MissionSigner(key, fleet.fleet, sender="ground", clock=clock.now_ns)
         self._verifier = MissionVerifier(key, clock=clock.now_ns, fleet=fleet.fleet)
+        self.status_verifier = status_verifier(fleet, key, clock)
         self._commands: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._events: deque[str] = deque(maxlen=4)
         self.recorder: Any = None
@@ -221,7 +232,7 @@ class GroundStation:
             stack.callback(command_pub.undeclare)
             mission_sub = session.declare_subscriber(keys.mission(fleet), self._on_mission_sample)
             stack.callback(mission_sub.undeclare)
-            watch = FleetWatch(session, fleet, self.roster, self.clock)
+            watch = FleetWatch(session, fleet, self.roster, self.clock, verifier=self.status_verifier)
             stack.callback(watch.close)
             self.control = control = MissionControl(
                 self.mission_cfg,
@@ -413,6 +424,7 @@ def operator_command(
     timeout_s: float = 3.0,
     repeat_s: float = 1.0,
     out: IO[str] | None = None,
+    status_key: bytes | None | bool = True,
 ) -> tuple[int, FleetReport]:
     """Run `meca mission <kind>`: status (listen gather_s, report), start, stop or estop (sign, send, wait
     until every robot that is not lost confirms, at most timeout_s [s]). Returns (exit code, report):
@@ -421,12 +433,17 @@ def operator_command(
     estop is sent at once and re-sent (freshly signed) every 50 ms for repeat_s, so it reaches agents even
     while this new session is still connecting; start goes out once, after the mission topic has a
     subscriber and the robots have been heard (or gather_s passed); stop is re-sent like estop.
+
+    Only statuses with a valid MAC under their robot's key confirm (`status_verifier` with the fleet key:
+    `status_key` True means `key` is it; an e-stop signed with the e-stop-only key passes the fleet key here,
+    or None without one, and then no confirmation can be authenticated and the exit code is 1).
     """
     out = out or sys.stdout
     robot_ids = tuple(r.id for r in fleet.enabled_robots)
     roster = Roster(robot_ids, clock)
     session = zs.session
-    watch = FleetWatch(session, fleet.fleet, roster, clock, mission_state=True)
+    verifier = status_verifier(fleet, key if status_key is True else status_key or None, clock)
+    watch = FleetWatch(session, fleet.fleet, roster, clock, mission_state=True, verifier=verifier)
     pub = None if kind == "status" else mission_publisher(session, fleet.fleet)
     signer = None
     if kind != "status":
@@ -503,6 +520,19 @@ def operator_command(
         print(
             f"{kind}: robot {r} did not confirm: reports {snap[r].state or 'nothing'}, not {want}", file=out
         )
+    if watch.roster.counters.unauthenticated:
+        print(
+            f"{kind}: ignored {watch.roster.counters.unauthenticated} robot statuses that failed "
+            f"authentication (last: {watch.last_rejection})",
+            file=out,
+        )
+    if verifier is None:
+        print(
+            f"{kind}: sent, but no confirmation can be authenticated: the robots' statuses are signed with "
+            "keys derived from the fleet key, which this console lacks; check the robots",
+            file=out,
+        )
+        return 1, report
     if report.lost or report.not_confirmed:
         return 1, report
     print(f"{kind}: every robot confirmed {want} ({sent} command(s) sent)", file=out)

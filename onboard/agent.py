@@ -15,10 +15,13 @@ authentic stop or e-stop is acted on as soon as it arrives (a zero-velocity comm
 the next tick. With `tick_on_frame` (a bench and lockstep-sim option) a tick runs as soon as a new frame
 arrives instead, so commands follow the mocap rate; the 10 Hz clock tick still runs when frames stop coming.
 
-Inputs, handled on zenoh's threads without blocking (the callbacks decode, verify and hand over; they never
-call zenoh):
-- meca/<fleet>/mocap: each frame is decoded (malformed ones are counted and dropped) into a latest-frame slot
-  of size one; a frame replaced before a tick used it counts as dropped. The ego robot is the body whose id
+Inputs, handled on zenoh's threads without blocking (the callbacks hand over, the mission callback after
+verifying; they never call zenoh):
+- meca/<fleet>/mocap: each payload is kept undecoded, with its receive time, in a slot of size one
+  (`MocapSlot`); a payload replaced before a tick took it counts as dropped, so a flood costs a copy per
+  frame. The tick decodes the payload it takes: a malformed one is counted and dropped (the frame in use
+  stays), a frame is checked for plausibility (`onboard.mocap_check`) and becomes the frame in use. Those
+  checks see the frames the ticks take, not every frame on the wire. The ego robot is the body whose id
   is the robot's fleet id (or its mocap body name); other robots, targets and obstacles are the bodies of
   each kind; bodies marked invalid are masked; obstacles of the mission file that the frame lacks are added.
   The pads are the model's (`PolicyModel.pads`), raised to the frame's counts where it has more entities.
@@ -31,11 +34,14 @@ call zenoh):
 Watchdogs (checked every tick; a failed check moves RUNNING to HOLD in that tick, and HOLD back to RUNNING
 when all pass again, unless the mission was stopped meanwhile). The two time limits are also deadlines: the
 loop wakes when the newest frame or heartbeat is about to expire and, in RUNNING, holds at once (a zero
-command and a status go out) rather than at the next tick; and a frame that arrives after its predecessor
-had gone stale holds too (the callback notes the gap), so a gap in the mocap just longer than the limit is
-never missed, whether it falls between two ticks or the loop wakes late:
+command and a status go out) rather than at the next tick; and a payload that arrives longer than the limit
+after the one before holds too (the callback notes the gap), so a gap in the mocap just longer than the limit
+is never missed, whether it falls between two ticks or the loop wakes late:
 - mocap age > `spec.STALE_FRAME_PERIODS` (3) policy periods; the age is max(now - frame t_ns, now - receive
   time), so a skewed clock on either side reads as stale rather than fresh;
+- implausible mocap (`onboard.mocap_check`): a second source, a seq going backwards, a frame dated more than
+  safety.mocap_future_tolerance_s ahead of this clock, a body faster than 3 times the fastest body's top
+  speed; resumed after 1 s of plausible frames;
 - the robot's own body missing from the newest frame or marked invalid;
 - no authentic mission command for the mission's heartbeat.timeout_s.
 
@@ -62,10 +68,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from onboard import keys, protocol, spec, state
+from onboard import keys, protocol, robot_auth, spec, state
 from onboard.clock import Clock, clock_from_env
 from onboard.config import (
     check_compatible,
+    estop_key,
     fleet_key,
     load_fleet,
     load_mission,
@@ -73,8 +80,10 @@ from onboard.config import (
 from onboard.controller import Controller, WorldView
 from onboard.errors import ConfigError, ProtocolError
 from onboard.frame_reader import FrameReader, VelocityEstimator
+from onboard.mocap_check import JUMP_SPEED_FACTOR, CheckLimits, MocapCheck
 from onboard.model import PolicyModel
 from onboard.protocol import AuthError, MissionCommand, MissionVerifier, MocapFrame, RobotCommand, RobotStatus
+from onboard.robot_auth import RobotKeys
 from onboard.zsession import ZenohSession, load_config
 
 ALIVE_ROLE = "robot"  # liveliness role of agents: meca/<fleet>/alive/robot/<id>
@@ -139,6 +148,45 @@ class LatestSlot:
             return self._fresh
 
 
+class MocapSlot:
+    """The mocap hand-over. The zenoh callback put()s each payload as it came, undecoded, with its receive
+    time [clock ns], replacing the one before: a flood of frames costs a copy each, not a decoding. The main
+    loop take()s the newest payload, decodes it and use()s the frame; peek() is (the frame in use, its receive
+    time), None before the first. `dropped` counts payloads replaced before the loop took them."""
+
+    def __init__(self) -> None:
+        self._raw = LatestSlot()
+        self._lock = threading.Lock()  # zenoh may run the callback on more than one thread
+        self._received_ns: int | None = None  # receive time of the newest payload
+        self._used: tuple[MocapFrame, int] | None = None
+
+    @property
+    def dropped(self) -> int:
+        return self._raw.dropped
+
+    def put(self, payload: bytes, recv_ns: int) -> int | None:
+        """Keep payload as the newest; returns the previous payload's receive time (None for the first)."""
+        with self._lock:
+            previous, self._received_ns = self._received_ns, recv_ns
+            self._raw.put((payload, recv_ns))
+        return previous
+
+    def take(self) -> tuple[bytes, int] | None:
+        """(the newest payload, its receive time) when it is new since the last take, else None."""
+        item, fresh = self._raw.take()
+        return item if fresh else None
+
+    @property
+    def has_new(self) -> bool:
+        return self._raw.has_new
+
+    def use(self, frame: MocapFrame, recv_ns: int) -> None:
+        self._used = (frame, recv_ns)
+
+    def peek(self) -> tuple[MocapFrame, int] | None:
+        return self._used
+
+
 class LatencyWindow:
     """The last `size` durations [us] and their p50 / p99."""
 
@@ -182,6 +230,10 @@ class Agent:
         if not self.robot.enabled:
             raise ConfigError(f"{self.fleet.source}: robot {self.robot.id!r} is disabled (enabled: false)")
         key = fleet_key(self.fleet, allow_dev=options.allow_dev_key)
+        # commands and statuses carry a MAC under this robot's own key (onboard.robot_auth)
+        self.robot_key = RobotKeys.load(self.fleet.auth.robot_keys, key, [self.robot.id]).for_robot(
+            self.robot.id
+        )
         model_path = options.model_path or self.mission.model
         manifest = options.manifest_path or self.mission.model.parent / "manifest.yaml"
         self.model = PolicyModel(model_path, manifest)
@@ -192,7 +244,11 @@ class Agent:
 
         # Commands signed before this process started are refused (a restart forgets the senders' seqs).
         self.verifier = MissionVerifier(
-            key, clock=self.clock.now_ns, fleet=self.fleet.fleet, not_before_ns=self.clock.now_ns()
+            key,
+            clock=self.clock.now_ns,
+            fleet=self.fleet.fleet,
+            not_before_ns=self.clock.now_ns(),
+            estop_key=estop_key(self.fleet),
         )
         self.controller = Controller.from_config(
             self.model, self.mission, self.robot, self.clock.now_ns, tick_on_frame=options.tick_on_frame
@@ -203,10 +259,25 @@ class Agent:
         self.stale_ns = spec.STALE_FRAME_PERIODS * self.period_ns
         self.heartbeat_timeout_ns = round(self.mission.heartbeat.timeout_s * 1e9)
         self.status_period_ns = round(options.status_period_s * 1e9)
+        # Implausible mocap holds the robot (onboard.mocap_check): a second source while the first is fresh,
+        # a seq going back, a frame dated ahead of this clock, a body faster than JUMP_SPEED_FACTOR times the
+        # fastest body's top speed.
+        top_speed = max(
+            spec.ROBOT_MAX_SPEED_MPS,
+            self.mission.target_max_speed_mps,
+            *(r.max_speed_mps for r in self.fleet.robots),
+        )
+        self.mocap_check = MocapCheck(
+            CheckLimits(
+                future_tolerance_ns=round(self.mission.safety.mocap_future_tolerance_s * 1e9),
+                max_speed_mps=JUMP_SPEED_FACTOR * top_speed,
+                source_window_ns=self.stale_ns,
+            )
+        )
 
         self.stop = threading.Event()
         self.wake = threading.Event()  # set by callbacks and signals: the main loop has something to do
-        self._slot = LatestSlot()
+        self._slot = MocapSlot()
         self._missions: collections.deque[tuple[int, MissionCommand]] = collections.deque()
         self._count_lock = threading.Lock()
         self.malformed = 0
@@ -237,22 +308,15 @@ class Agent:
     def robot_id(self) -> str:
         return self.robot.id
 
-    # --- zenoh callbacks: decode / verify, hand over, return (never block, never call zenoh) ---------------
+    # --- zenoh callbacks: keep / verify, hand over, return (never block, never call zenoh) -----------------
 
     def _on_mocap(self, sample: zenoh.Sample) -> None:
+        # Kept undecoded: the loop decodes the payload it takes (`_take_frame`), so a flood costs a copy each.
         now = self.clock.now_ns()
-        try:
-            frame = protocol.decode_mocap_frame(sample.payload.to_bytes())
-        except ProtocolError as exc:
-            self._count_malformed("mocap", exc)
-            return
-        previous = self._slot.peek()
-        if previous is not None:
-            gap_ns = now - min(previous[0].t_ns, previous[1])  # the previous frame's age when this one came
-            if gap_ns > self.stale_ns:
-                with self._count_lock:
-                    self._stale_gap_ns = gap_ns
-        self._slot.put((frame, now))
+        previous_ns = self._slot.put(sample.payload.to_bytes(), now)
+        if previous_ns is not None and now - previous_ns > self.stale_ns:  # nothing came for longer than that
+            with self._count_lock:
+                self._stale_gap_ns = now - previous_ns
         if self.options.tick_on_frame:
             self.wake.set()
 
@@ -451,6 +515,10 @@ class Agent:
             return
         limit_ms = self.stale_ns / 1e6
         age_ns = self._mocap_age_ns(now, self._slot.peek())
+        if age_ns is not None and age_ns > self.stale_ns and self._slot.has_new:
+            # the frame in use is stale but a newer payload waits (this loop woke late): use that one
+            self._take_frame(now)
+            age_ns = self._mocap_age_ns(now, self._slot.peek())
         silent_ns = None if self._last_heartbeat_ns is None else now - self._last_heartbeat_ns
         if gap_ns is not None:
             reason = f"mocap stale: no fresh frame for {gap_ns / 1e6:.0f} ms (limit {limit_ms:.0f} ms)"
@@ -485,6 +553,8 @@ class Agent:
             return False, "no mocap frame yet"
         if age_ns > self.stale_ns:
             return False, f"mocap stale: {age_ns / 1e6:.0f} ms old (limit {self.stale_ns / 1e6:.0f} ms)"
+        if self.mocap_check.reason:
+            return False, f"implausible mocap: {self.mocap_check.reason}"
         if view is None:
             return False, why
         if self._last_heartbeat_ns is None:
@@ -497,21 +567,33 @@ class Agent:
             )
         return True, ""
 
+    def _take_frame(self, now: int) -> None:
+        """Decode the newest mocap payload if the loop has not taken it yet: a malformed one is counted and
+        dropped (the frame in use stays); a frame is checked for plausibility (`mocap_check`, whose verdict
+        the watchdog reads) and becomes the frame in use, with its velocities."""
+        taken = self._slot.take()
+        if taken is None:
+            return
+        payload, recv_ns = taken
+        try:
+            frame = protocol.decode_mocap_frame(payload)
+        except ProtocolError as exc:
+            self._count_malformed("mocap", exc)
+            return
+        self.mocap_check.check(frame, recv_ns, now)
+        self._slot.use(frame, recv_ns)
+        self._frame_velocities = self._velocities.update(frame)
+        ego = self.reader.find_ego(frame)
+        if not self._said_estimated and ego is not None and ego.id in self._velocities.estimated:
+            self._said_estimated = True
+            _log(self.robot.id, "the mocap frames carry no velocity of this robot: using finite differences")
+
     def _tick(self, now: int) -> None:
-        item, fresh = self._slot.take()
+        self._take_frame(now)
+        item = self._slot.peek()
         view, why = None, ""
         if item is not None:
-            frame, _ = item
-            if fresh:
-                self._frame_velocities = self._velocities.update(frame)
-                ego = self.reader.find_ego(frame)
-                if not self._said_estimated and ego is not None and ego.id in self._velocities.estimated:
-                    self._said_estimated = True
-                    _log(
-                        self.robot.id,
-                        "the mocap frames carry no velocity of this robot: using finite differences",
-                    )
-            view, why = self.reader.read(frame, self._frame_velocities)
+            view, why = self.reader.read(item[0], self._frame_velocities)
         ready, reason = self._watchdog(now, self._mocap_age_ns(now, item), view, why)
         self._transitioned(self.machine.tick(ready, reason), now)
         if self.machine.state == state.RUNNING and view is not None:
@@ -531,7 +613,7 @@ class Agent:
 
     def _publish_cmd(self, cmd: RobotCommand) -> None:
         assert self._cmd_pub is not None
-        self._cmd_pub.put(protocol.encode(cmd))
+        self._cmd_pub.put(robot_auth.sign(cmd, self.robot_key))
         self._cmd_seq += 1
 
     def status(self, now: int) -> RobotStatus:
@@ -556,7 +638,7 @@ class Agent:
 
     def _publish_status(self, now: int) -> None:
         assert self._status_pub is not None
-        self._status_pub.put(protocol.encode(self.status(now)))
+        self._status_pub.put(robot_auth.sign(self.status(now), self.robot_key))
         self._status_seq += 1
 
 

@@ -90,6 +90,8 @@ class MissionVerifier:
     verifier's process started, so a command captured earlier cannot be replayed to a restarted agent, which
     has forgotten the senders' seqs; e-stops are exempt, a replayed one can only stop the robot); malformed
     payloads raise WireError as `decode` does. Only an accepted command updates the per-sender seq.
+    An authentic e-stop is accepted whatever its t_ns and seq (it can only stop robots), and with `estop_key`
+    also when signed with that key, which authorizes nothing but e-stops (docs/security.md).
     Thread-safe. The window is also the clock skew tolerated between signer and verifier (docs/deploy.md).
     """
 
@@ -101,8 +103,10 @@ class MissionVerifier:
         *,
         fleet: str | None = None,
         not_before_ns: int | None = None,
+        estop_key: bytes | None = None,
     ) -> None:
         self._key = _check_key(key)
+        self._estop_key = None if estop_key is None else _check_key(estop_key)
         if window_ns <= 0:
             raise ConfigError(f"mission time window must be positive, got {window_ns} ns")
         self.window_ns = int(window_ns)
@@ -119,12 +123,22 @@ class MissionVerifier:
     def verify(self, payload: bytes) -> MissionCommand:
         signed = decode(SignedMission, payload)
         cmd = signed.command
-        if not hmac.compare_digest(mission_mac(cmd, self._key), signed.mac):
+        authentic = hmac.compare_digest(mission_mac(cmd, self._key), signed.mac)
+        if not authentic and self._estop_key is not None and cmd.kind == "estop":
+            authentic = hmac.compare_digest(mission_mac(cmd, self._estop_key), signed.mac)
+        if not authentic:
             raise AuthError(
                 "bad_mac", f"mission seq {cmd.seq} from {cmd.sender}: bad MAC (forged or altered)"
             )
         if self.fleet is not None and cmd.fleet != self.fleet:
             raise AuthError("wrong_fleet", f"mission for fleet {cmd.fleet!r}, this is fleet {self.fleet!r}")
+        if cmd.kind == "estop":
+            # Obeyed whatever its time and seq: a console with a skewed clock, or restarted with its seq
+            # behind, must still stop the fleet, and a replayed e-stop can only stop it again.
+            with self._lock:
+                if cmd.seq > self._last_seq.get(cmd.sender, -1):
+                    self._last_seq[cmd.sender] = cmd.seq
+            return cmd
         with self._lock:
             last = self._last_seq.get(cmd.sender)
             if last is not None and cmd.seq <= last:
@@ -134,7 +148,7 @@ class MissionVerifier:
                 raise AuthError("stale", f"mission t_ns {cmd.t_ns} is {(now - cmd.t_ns) / 1e9:.3f} s old")
             if cmd.t_ns > now + self.window_ns:
                 raise AuthError("future", f"mission t_ns {cmd.t_ns} is {(cmd.t_ns - now) / 1e9:.3f} s ahead")
-            if self.not_before_ns is not None and cmd.t_ns < self.not_before_ns and cmd.kind != "estop":
+            if self.not_before_ns is not None and cmd.t_ns < self.not_before_ns:
                 raise AuthError(
                     "before_start",
                     f"mission t_ns {cmd.t_ns} is {(self.not_before_ns - cmd.t_ns) / 1e9:.3f} s before this "

@@ -112,7 +112,7 @@ def synthetic_frame(
         )
     for oid, position in obstacles:
         bodies.append(MocapBody(oid, "obstacle", position, None, True))
-    return MocapFrame(seq, t_ns, tuple(bodies))
+    return MocapFrame(seq, t_ns, tuple(bodies), source="bench")
 
 
 def _percentiles(values: np.ndarray) -> dict[str, float | None]:
@@ -363,6 +363,7 @@ def tick_stages(
         bodies += [
             MocapBody(o.id, "obstacle", tuple(o.position_m), (0.0, 0.0), True) for o in mission.obstacles
         ]
+        # no source: the decoder of an older revision (the baseline) reads these frames too
         payloads.append(protocol.encode(MocapFrame(seq, 1_000_000 + seq * 10_000_000, tuple(bodies))))
     times = np.zeros((len(payloads), len(TICK_STAGES)))
     baseline_us = np.zeros(len(payloads))

@@ -396,6 +396,12 @@ def _config_check(args: argparse.Namespace) -> int:
         key_note["warning"] = "the public demo key: a lab replaces it (docs/deploy.md)"
     warnings: list[str] = []
     zenoh_files = _check_zenoh_configs(fleet, warnings)
+    if fleet.backend == "real" and fleet.auth.robot_keys == "derived":
+        warnings.append(
+            f"{_display_path(fleet.source)}: auth.robot_keys is derived: every holder of the fleet key (every "
+            "robot) can make any robot's key, so a compromised robot could drive another; give each robot its "
+            "own key (a folder of <robot id>.key files, docs/security.md)"
+        )
     if not mission.safety.collision_shield:
         warnings.append(
             f"{_display_path(mission.source)}: safety.collision_shield is false: nothing slows a robot before "

@@ -36,6 +36,7 @@ from onboard.config_schema import (
     Section,
     Str,
     Vec,
+    WordOrPath,
     checked,
     context_of,
     read_yaml,
@@ -109,6 +110,9 @@ class SafetyConfig:
     # how long the shield keeps a body the tracker lost (invalid or missing) at its last pose, grown by its
     # top speed times its age; beyond it the robot holds until the body is seen again (onboard.agent)
     shield_memory_s: float = checked(Num(0.0, 10.0), 1.0)
+    # how far ahead of the agent's clock a mocap frame may be dated (clock skew between the mocap host and
+    # the robot) before the agent holds: implausible mocap (onboard.mocap_check)
+    mocap_future_tolerance_s: float = checked(Num(0.0, 60.0), 0.5)
 
 
 @dataclass(frozen=True)
@@ -239,6 +243,15 @@ class AuthConfig:
 
     key_file: Path | None = checked(FilePath(nullable=True))  # hex key file ('#' comments allowed), or null
     key_env: str = checked(Str(pattern=_ENV_NAME, desc="an environment variable name"), "MECA_FLEET_KEY")
+    # The keys robot commands and statuses are signed with (onboard.robot_auth): "derived" from the fleet key
+    # (keeps out whoever lacks the fleet key), or a folder of <robot id>.key files, one random key per robot.
+    robot_keys: str = checked(WordOrPath(("derived",)), "derived")
+    # An e-stop-only key (hex file, or the env var when set), null for none: agents obey an e-stop signed with
+    # it and nothing else, so every operator console can hold it without being able to start a mission.
+    estop_key_file: Path | None = checked(FilePath(nullable=True), None)
+    estop_key_env: str = checked(
+        Str(pattern=_ENV_NAME, desc="an environment variable name"), "MECA_ESTOP_KEY"
+    )
 
 
 @dataclass(frozen=True)
@@ -426,6 +439,24 @@ def fleet_key(cfg: FleetConfig, allow_dev: bool = False) -> bytes:
             "with it): make the lab's own key (docs/deploy.md), or pass --dev on a network no one else shares"
         )
     return key
+
+
+def estop_key(cfg: FleetConfig) -> bytes | None:
+    """The fleet's e-stop-only key (auth.estop_key_env when set, else auth.estop_key_file), None when the
+    fleet has none. Raises ConfigError when the named one is not a valid key."""
+    if os.environ.get(cfg.auth.estop_key_env):
+        origin = f"environment variable {cfg.auth.estop_key_env} (auth.estop_key_env of {cfg.source})"
+        return _parse_key(os.environ[cfg.auth.estop_key_env], origin)
+    if cfg.auth.estop_key_file is None:
+        return None
+    try:
+        text = cfg.auth.estop_key_file.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        why = getattr(exc, "strerror", None) or "not a UTF-8 text file"
+        raise ConfigError(
+            f"{cfg.source}: auth.estop_key_file: cannot read {cfg.auth.estop_key_file}: {why}"
+        ) from None
+    return _parse_key(text, f"{cfg.auth.estop_key_file} (auth.estop_key_file of {cfg.source})")
 
 
 # --- Fleet and mission together -----------------------------------------------------------------------------

@@ -206,6 +206,22 @@ class FilePath(Check):
         return Path(os.path.normpath(ctx.base / Path(value).expanduser()))
 
 
+class WordOrPath(Check):
+    """One of a few words, kept as it is, or else a path relative to the config file's folder, stored absolute
+    (e.g. auth.robot_keys: "derived" or a folder)."""
+
+    def __init__(self, words: tuple[str, ...]) -> None:
+        self.words = words
+        self.desc = " or ".join(repr(w) for w in words) + " or a path"
+
+    def parse(self, value: Any, ctx: Ctx, where: str) -> Any:
+        if not isinstance(value, str) or not value.strip():
+            raise self.bad(value, ctx, where)
+        if value in self.words:
+            return value
+        return str(Path(os.path.normpath(ctx.base / Path(value).expanduser())))
+
+
 class Vec(Check):
     """A fixed-length list of numbers, stored as a tuple."""
 

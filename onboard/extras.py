@@ -35,6 +35,7 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "onnx": "train",
     "pytest": "dev",
     "pytest_timeout": "dev",
+    "xdist": "dev",
     "hypothesis": "dev",
     "jsonschema": "dev",
 }

@@ -1,5 +1,6 @@
-"""`meca keys new PATH`: a new fleet key, written so that only its owner can read it; `meca keys acl`: the
-zenoh router config with access control per robot (onboard.acl).
+"""`meca keys new PATH`: a new fleet key, written so that only its owner can read it; `meca keys robots
+FOLDER`: one key per robot (onboard.robot_auth); `meca keys acl`: the zenoh router config with access control
+per robot (onboard.acl).
 
 The key is 32 random bytes (`secrets.token_bytes`) in hex on one line, after a comment saying what it is, in
 the format `onboard.config.fleet_key` reads. The file is created with mode 0600 (no group or other access,
@@ -24,7 +25,13 @@ _HEADER = """\
 """
 
 
-def new_key_file(path: Path, force: bool = False) -> bytes:
+_ROBOT_HEADER = """\
+# MECA robot key of {robot}, made by `meca keys robots`. Whoever holds it can command {robot}'s base and speak
+# for {robot} to the ground station: only {robot}'s computer, the ground station and a simulated plant hold it.
+"""
+
+
+def new_key_file(path: Path, force: bool = False, header: str = _HEADER) -> bytes:
     """Write a new key to `path` (mode 0600) and return it; MecaError when the file exists and not force."""
     key = secrets.token_bytes(KEY_BYTES)
     flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if force else os.O_EXCL)
@@ -39,7 +46,7 @@ def new_key_file(path: Path, force: bool = False) -> bytes:
         raise MecaError(f"{path}: cannot write: {exc.strerror or exc}") from None
     try:
         os.fchmod(fd, 0o600)  # also when --force replaced a file that had other permissions
-        os.write(fd, (_HEADER + key.hex() + "\n").encode())
+        os.write(fd, (header + key.hex() + "\n").encode())
     finally:
         os.close(fd)
     return key
@@ -53,6 +60,26 @@ def _keys_new(args: argparse.Namespace) -> int:
     )
     print(
         "point auth.key_file of the fleet file at it, and copy it (mode 0600) to the ground station and every robot"
+    )
+    return 0
+
+
+def _keys_robots(args: argparse.Namespace) -> int:
+    from onboard.config import load_fleet
+
+    fleet = load_fleet(args.fleet)
+    folder = Path(args.folder)
+    existing = [r for r in fleet.robot_ids if (folder / f"{r}.key").exists()]
+    if existing and not args.force:  # all or nothing: a half-written folder helps no one
+        raise MecaError(
+            f"{folder}: {', '.join(r + '.key' for r in existing)} exist; give --force to replace them"
+        )
+    for r in fleet.robot_ids:
+        new_key_file(folder / f"{r}.key", force=True, header=_ROBOT_HEADER.format(robot=r))
+    print(f"{folder}: {len(fleet.robot_ids)} robot keys ({', '.join(fleet.robot_ids)}), mode 0600")
+    print(
+        "point auth.robot_keys of the fleet file at the folder; copy rX.key to robot rX only, and the folder "
+        "to the ground station"
     )
     return 0
 
@@ -106,6 +133,24 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
     new.add_argument("path", metavar="PATH", help="the key file to write")
     new.add_argument("--force", action="store_true", help="replace an existing file")
     new.set_defaults(func=_keys_new)
+    robots = ks.add_parser(
+        "robots",
+        help="write one random key per robot of the fleet into FOLDER (mode 0600)",
+        formatter_class=formatter_class,
+        description=(
+            "Write FOLDER/<robot id>.key for every robot of the fleet file: the keys robot commands and\n"
+            "statuses are signed with when the fleet file's auth.robot_keys names FOLDER. Robot rX's computer\n"
+            "gets rX.key only, so it cannot command another robot's base; the ground station and a simulated\n"
+            "plant get them all. Existing keys are kept unless --force."
+        ),
+        epilog="example:\n  meca keys robots --fleet deploy/fleet-lab.yaml /etc/meca/robot-keys",
+    )
+    from onboard.commands import DEFAULT_FLEET
+
+    robots.add_argument("folder", metavar="FOLDER", help="the folder to write the keys into")
+    robots.add_argument("--fleet", default=DEFAULT_FLEET, help=f"fleet file (default {DEFAULT_FLEET})")
+    robots.add_argument("--force", action="store_true", help="replace existing keys")
+    robots.set_defaults(func=_keys_robots)
     _register_acl(ks, formatter_class)
 
 

@@ -17,7 +17,8 @@ JSON Schemas of the MCAP channels (`SCHEMAS`, generated) and the encoder. Checks
 strings, the plant control's cross-field rules.
 
 Every field is required on the wire: a sender that leaves out `valid` must not have its body read as valid, so
-no field has a default (the plant control's optional fields excepted, as its format always had them).
+no field has a default (the plant control's optional fields excepted, as its format always had them, and a
+mocap frame's `source`, which frames recorded before it lack).
 
 Messages built in code are checked when they are encoded: `encode` runs the decoder over its own output, so
 what leaves a process is exactly what a receiver accepts, and a bad value raises WireError at the sender with
@@ -116,7 +117,16 @@ CONTROL_VALUE_RANGE = {
 }
 
 DECODE_REASONS = ("malformed", "oversized", "version")
-AUTH_REASONS = ("bad_mac", "replayed", "stale", "future", "wrong_fleet")
+AUTH_REASONS = (
+    "bad_mac",
+    "replayed",
+    "stale",
+    "future",
+    "wrong_fleet",
+    "unsigned",
+    "unknown_robot",
+    "wrong_robot",
+)
 
 
 class WireError(ProtocolError):
@@ -155,6 +165,8 @@ Duration = Annotated[float, msgspec.Meta(ge=0.0, le=DURATION_LIMIT)]
 _MISSION_ID = "[A-Za-z0-9][A-Za-z0-9_.:-]{0,127}"
 MissionId = Annotated[str, msgspec.Meta(pattern=f"^{_MISSION_ID}\\Z")]
 Sha256 = Annotated[str, msgspec.Meta(pattern="^(?:[0-9a-f]{64})?\\Z")]
+# A mocap publisher's id: an id that may also hold "." and ":" (host names, "bridge:<host>:<pid>"), or "".
+SourceId = Annotated[str, msgspec.Meta(pattern=f"^(?:{_MISSION_ID})?\\Z")]
 Mac = Annotated[str, msgspec.Meta(pattern="^[0-9a-f]{64}\\Z")]
 ParamValue = (
     Annotated[str, msgspec.Meta(max_length=MAX_PARAM_STR_LEN)]
@@ -199,14 +211,19 @@ class MocapBody(msgspec.Struct, **_NESTED):
     valid: bool
 
 
-class MocapFrame(msgspec.Struct, **_MESSAGE):
-    """All tracked bodies of the arena at capture time t_ns [ns, wall clock]; seq counts the source's frames."""
+class MocapFrame(msgspec.Struct, omit_defaults=True, **_MESSAGE):
+    """All tracked bodies of the arena at capture time t_ns [ns, wall clock]; seq counts the source's frames.
+
+    source: the id of the process that published the frame (e.g. "bridge:<host>:<pid>"), so an agent can
+    tell two publishers apart (onboard.mocap_check); "" (left out on the wire) in frames recorded before
+    frames carried it."""
 
     SCHEMA_NAME: ClassVar[str] = "meca.MocapFrame"
 
     seq: UInt
     t_ns: UInt
     bodies: Annotated[tuple[MocapBody, ...], msgspec.Meta(max_length=MAX_BODIES)]
+    source: SourceId = ""
 
     def __post_init__(self) -> None:
         bodies = self.bodies
@@ -236,10 +253,11 @@ class MocapFrame(msgspec.Struct, **_MESSAGE):
         return tuple(b for b in self.bodies if b.kind == kind)
 
 
-class RobotCommand(msgspec.Struct, **_MESSAGE):
+class RobotCommand(msgspec.Struct, omit_defaults=True, **_MESSAGE):
     """An agent's command to its robot base: the policy's action and the velocity setpoint [m/s, world frame].
 
     mode: "run" (track velocity_mps), "hold" (zero velocity, ready to resume), "stop" (mission over), "estop".
+    mac: HMAC-SHA256 (hex) under the robot's key (onboard.robot_auth), "" (left out on the wire) unsigned.
     """
 
     SCHEMA_NAME: ClassVar[str] = "meca.RobotCommand"
@@ -250,13 +268,14 @@ class RobotCommand(msgspec.Struct, **_MESSAGE):
     action: Annotated[int, msgspec.Meta(ge=0, le=N_ACTIONS - 1)]
     velocity_mps: Annotated[Velocity, msgspec.Meta(description="velocity setpoint [m/s, world frame]")]
     mode: Literal[COMMAND_MODES]  # type: ignore[valid-type]
+    mac: Sha256 = ""
 
 
-class RobotStatus(msgspec.Struct, **_MESSAGE):
+class RobotStatus(msgspec.Struct, omit_defaults=True, **_MESSAGE):
     """An agent's status heartbeat. mocap_age_ms [ms]: age of the newest frame used; latency_p50_us,
     latency_p99_us [us]: inference latency percentiles; null where nothing was measured yet.
     dropped / malformed / auth_rejected count messages since start. model_sha256: the loaded model file's
-    hex digest, "" when none is loaded."""
+    hex digest, "" when none is loaded. mac: as RobotCommand's."""
 
     SCHEMA_NAME: ClassVar[str] = "meca.RobotStatus"
 
@@ -271,6 +290,7 @@ class RobotStatus(msgspec.Struct, **_MESSAGE):
     malformed: UInt
     auth_rejected: UInt
     model_sha256: Sha256
+    mac: Sha256 = ""
 
 
 class MissionCommand(msgspec.Struct, **_MESSAGE):

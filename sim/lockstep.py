@@ -65,6 +65,7 @@ def plant_frame(plant: Plant, seq: int, names: list[str], kinds: list[str]) -> p
             protocol.MocapBody(nm, kd, (float(p[0]), float(p[1])), (float(v[0]), float(v[1])), True)
             for nm, kd, p, v in zip(names, kinds, pos, vel, strict=True)
         ),
+        source="plant",
     )
 
 

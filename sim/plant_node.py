@@ -38,8 +38,10 @@ import zenoh
 
 from onboard import keys, protocol
 from onboard.clock import Clock, clock_from_env
-from onboard.config import FleetConfig, MissionConfig, check_compatible, load_fleet, load_mission
+from onboard.config import FleetConfig, MissionConfig, check_compatible, fleet_key, load_fleet, load_mission
 from onboard.errors import ConfigError, ProtocolError
+from onboard.messages import AuthError, RobotCommand
+from onboard.robot_auth import RobotKeys, RobotVerifier
 from onboard.targets import parse_targets
 from onboard.zsession import ZenohSession, load_config
 from sim.mocap import MocapEmulator, MocapParams
@@ -157,6 +159,13 @@ class PlantNode:
         )
         for occ in options.occlusions:
             self._body_name(occ.body)  # ConfigError now rather than at start
+        # The plant obeys only commands with a valid MAC under their robot's key (onboard.robot_auth), as a
+        # real base does; it is a simulator, so the public demo key is allowed here.
+        keys_ = RobotKeys.load(
+            self.fleet.auth.robot_keys, fleet_key(self.fleet, allow_dev=True), self.fleet.robot_ids
+        )
+        self.cmd_verifier = RobotVerifier(RobotCommand, keys_, clock=self.clock.now_ns)
+        self._rejects_logged_ns: int | None = None
         self._inbox: collections.deque[tuple[int, str, bytes, int]] = collections.deque()
         self.stop = threading.Event()
         self.start_ns: int | None = None
@@ -164,6 +173,7 @@ class PlantNode:
             "commands": 0,
             "commands_malformed": 0,
             "commands_unknown_robot": 0,
+            "commands_rejected": 0,  # failed authentication (forged, unsigned, another robot's, replayed)
             "states": 0,
             "states_malformed": 0,
             "controls": 0,
@@ -225,6 +235,14 @@ class PlantNode:
             return
         if not self.plant.has_robot(robot_id):
             self.counts["commands_unknown_robot"] += 1
+            return
+        try:
+            self.cmd_verifier.verify(payload, robot_id)
+        except AuthError as exc:
+            self.counts["commands_rejected"] += 1
+            if self._rejects_logged_ns is None or recv_ns - self._rejects_logged_ns >= 1_000_000_000:
+                self._rejects_logged_ns = recv_ns  # one line a second at most: a flood cannot fill the log
+                _log(f"command rejected ({exc.reason}, {self.counts['commands_rejected']} so far): {exc}")
             return
         self.counts["commands"] += 1
         self._cmd_latency_ms.append((recv_ns - cmd.t_ns) * 1e-6)

@@ -1,8 +1,8 @@
 """Wire messages for tests, every field given: those a test does not care about at neutral values.
 
-The declarations (onboard/messages.py) have no defaults, since every field is required on the wire; tests that
-need one heartbeat, one mission state or one mocap frame build it here instead of writing the neutral fields
-out each time."""
+The declarations (onboard/messages.py) have few defaults, since every field is required on the wire; tests
+that need one heartbeat, one mission state or one mocap frame build it here instead of writing the neutral
+fields out each time."""
 
 from __future__ import annotations
 
@@ -69,11 +69,13 @@ def mocap_frame(
     robots: Mapping[str, Point | At] | None = None,
     targets: Mapping[str, Point | At] | None = None,
     obstacles: Mapping[str, Point | At] | None = None,
+    source: str = "test",
 ) -> MocapFrame:
-    """A MocapFrame of the robots, then the targets, then the obstacles, each {id: position or At} in order.
+    """A MocapFrame of the robots, then the targets, then the obstacles, each {id: position or At} in order,
+    published by `source`.
 
     A body given by its position alone is valid; robots and targets then stand still (velocity (0, 0)),
     obstacles have no velocity (None)."""
     bodies = _bodies("robot", robots, STILL) + _bodies("target", targets, STILL)
     bodies += _bodies("obstacle", obstacles, None)
-    return MocapFrame(seq, t_ns, tuple(bodies))
+    return MocapFrame(seq, t_ns, tuple(bodies), source=source)

@@ -11,6 +11,12 @@ backend: real
 auth:
   key_file: null
   key_env: MECA_FLEET_KEY
+  # One key per robot for its commands and statuses (`meca keys robots /etc/meca/robot-keys`): robot rX holds
+  # rX.key only, the ground station all of them. "derived" would let any robot make every robot's key.
+  robot_keys: /etc/meca/robot-keys
+  # The e-stop-only key every operator console may hold (`meca keys new /etc/meca/estop.key`); agents obey an
+  # e-stop signed with it and nothing else. null: e-stops need the fleet key.
+  estop_key_file: null
 
 zenoh:
   ground: zenoh/client-ground.json5

@@ -51,6 +51,7 @@ safety:
                             # on top of the mocap frame's age: the shield looks that far ahead (not at targets)
   shield_memory_s: 1.0      # a body the tracker lost stays in the shield at its last pose, grown by its top
                             # speed times its age, this long; then the robot holds until it is seen again
+  mocap_future_tolerance_s: 0.5  # a mocap frame dated further ahead of the robot's clock is implausible: hold
 
 # Mission heartbeat from the ground station: an agent that hears none for timeout_s holds (zero velocity).
 heartbeat:

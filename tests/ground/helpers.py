@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from onboard import keys, protocol
+from onboard import keys, protocol, robot_auth
 from onboard.protocol import MissionVerifier, WireError
 from onboard.zsession import ZenohSession, load_config, loopback_config
 from tests.conftest import REPO_ROOT, free_port, wait_until
@@ -135,6 +135,7 @@ class FakeAgent:
         self.ignore = ignore
         self.status_period_s = 1.0 / status_hz
         self._verifier = MissionVerifier(key, fleet=fleet)
+        self._robot_key = robot_auth.derive_robot_key(key, robot_id)  # the fleets here keep robot_keys derived
         self._inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._quit = threading.Event()
         if zenoh_config is not None:
@@ -184,7 +185,7 @@ class FakeAgent:
                 next_status = now + self.status_period_s
                 self._seq += 1
                 msg = robot_status(self._seq, time.time_ns(), self.robot_id, self.state, latency_p99_us=150.0)
-                self._pub.put(protocol.encode(msg))
+                self._pub.put(robot_auth.sign(msg, self._robot_key))
             self._quit.wait(0.005)
 
     def close(self) -> None:

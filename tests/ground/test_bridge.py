@@ -21,6 +21,7 @@ from ground.bridge import (
     MotionCaptureMissing,
     SourceOptions,
     body_specs,
+    bridge_source_id,
     make_source,
     obstacle_bodies,
     run_bridge,
@@ -395,6 +396,7 @@ def test_run_bridge_publishes_one_mocap_frame_per_source_frame_over_zenoh(config
     assert wait_until(lambda: len(got) == len(seen), timeout_s=2.0)
     frames = [protocol.decode_mocap_frame(p) for p in got]
     assert frames == seen
+    assert {f.source for f in frames} == {bridge_source_id()}  # "bridge:<host>:<pid>": agents tell two apart
     assert len(frames[-1].of_kind("robot")) == 5 and len(frames[-1].of_kind("obstacle")) == 2
     assert b.rate_hz == pytest.approx(mission.mocap_rate_hz, rel=0.1)
 

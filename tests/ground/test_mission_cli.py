@@ -91,8 +91,9 @@ def test_estop_with_every_agent_alive_returns_zero_once_all_confirmed(fleet3, ag
     assert report["lost"] == [] and report["not_confirmed"] == []
     assert {r: v["state"] for r, v in report["robots"].items()} == dict.fromkeys(IDS3, "ESTOP")
     assert all(a.state == "ESTOP" and "estop" in a.kinds() for a in agents)
+    # Copies go out every 50 ms until every robot confirmed: one when the confirmations beat the second.
+    assert report["sent"] >= 1
     assert all(a.rejected == 0 for a in agents)  # every copy freshly signed: no replays
-    assert report["sent"] >= 2
 
 
 def test_estop_names_an_agent_that_does_not_confirm(hub, fleet3):

@@ -145,7 +145,7 @@ def arena(tick: int, n_robots: int, t_ns: int) -> protocol.MocapFrame:
         protocol.MocapBody("o1", "obstacle", (0.4, 0.3), None, valid=True),
         protocol.MocapBody("o2", "obstacle", (-0.5, -0.4), None, valid=True),
     ]
-    return protocol.MocapFrame(tick, t_ns, tuple(bodies))
+    return protocol.MocapFrame(tick, t_ns, tuple(bodies), source="test")
 
 
 def publish_fleet(port: int, fleet: str, duration_s: float, rate_hz: float, n_robots: int) -> None:

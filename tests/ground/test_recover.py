@@ -366,7 +366,7 @@ def test_sigkilled_recorder_process_loses_nothing_older_than_one_second(repo_roo
             status_pub.put(protocol.encode(robot_status(i, t, "r1", "RUNNING")))
             if i % 2 == 0:
                 body = protocol.MocapBody("r1", "robot", (0.001 * i, 0.0), (0.2, 0.0), valid=True)
-                mocap_pub.put(protocol.encode(protocol.MocapFrame(i // 2, t, (body,))))
+                mocap_pub.put(protocol.encode(protocol.MocapFrame(i // 2, t, (body,), source="test")))
             sent.append(t)
             if time.monotonic() - t_start > 4.2:
                 break

@@ -326,7 +326,7 @@ def test_two_robots_overlapping_in_a_recorded_flight_are_one_contact_and_a_hold_
             protocol.MocapBody("r3", "robot", (0.0, 0.8), velocity_mps=None, valid=True),
             protocol.MocapBody("t1", "target", (-0.8, -0.8), velocity_mps=None, valid=True),
         )
-        pubs[keys.mocap(FLEET)].put(protocol.encode(protocol.MocapFrame(i, t, bodies)))
+        pubs[keys.mocap(FLEET)].put(protocol.encode(protocol.MocapFrame(i, t, bodies, source="test")))
         if i % 20 == 0:
             state = "HOLD" if 20 <= i < 60 else "RUNNING"
             pubs[keys.robot_status(FLEET, "r3")].put(protocol.encode(robot_status(i, t, "r3", state)))

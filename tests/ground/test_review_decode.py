@@ -57,7 +57,8 @@ def _frames(rng: np.random.Generator, n: int) -> list[bytes]:
         if i >= 200:  # a body that joins late
             bodies.append(protocol.MocapBody("t2", "target", (0.5, -0.5), None, True))
         t = T0 + i * 10_000_000 + (30_000_000 if i % 50 == 7 else 0)  # some frames arrive late
-        out.append(protocol.encode(protocol.MocapFrame(i, t, tuple(bodies))))
+        source = "bridge:test:1" if i % 4 else ""  # frames recorded before frames had a source lack it
+        out.append(protocol.encode(protocol.MocapFrame(i, t, tuple(bodies), source=source)))
     out.append(protocol.encode(protocol.MocapFrame(n, T0 + n * 10_000_000, ())))
     return out
 

@@ -469,17 +469,35 @@ def test_a_stream_of_malformed_frames_is_counted_while_the_agent_keeps_running(a
         b"{" * 100_000,  # oversized
         good.replace('"kind":"target"', '"kind":"ghost"').encode(),
     ]
+    # The callback keeps the newest payload undecoded and a tick decodes the one it takes: of a burst of bad
+    # payloads with no good frame after it, the ones a tick took are counted malformed (the last one at least),
+    # the others were replaced unread (dropped).
+    agent.feed_frames.clear()
+    time.sleep(0.05)  # the feeder may be mid-publish
+    seq = agent.latest_status().seq
+    assert wait_until(lambda: agent.latest_status().seq > seq, timeout_s=2.0)  # a status after the last frame
+    before = agent.latest_status()
     n = 200
     for i in range(n):  # blocking on congestion: zenoh's default (drop) may lose some on a loaded machine
         agent.session.put(
             keys.mocap(FLEET), bad[i % len(bad)], congestion_control=zenoh.CongestionControl.BLOCK
         )
+
+    def taken_or_dropped() -> int:
+        s = agent.latest_status()
+        return s.malformed - before.malformed + s.dropped - before.dropped
+
+    assert wait_until(lambda: taken_or_dropped() >= n, timeout_s=5.0), agent.latest_status()
+    mocap_malformed = agent.latest_status().malformed - before.malformed
+    assert mocap_malformed >= 1 and taken_or_dropped() <= n + 1  # + the last good frame, if it was not taken
+    agent.feed_frames.set()
     agent.put_mission(b'{"v":1,"payload":{},"mac":"00"}')  # a malformed mission command counts too
-    assert wait_until(lambda: agent.latest_status().malformed == n + 1, timeout_s=5.0), agent.latest_status()
+    want = before.malformed + mocap_malformed + 1
+    assert wait_until(lambda: agent.latest_status().malformed == want, timeout_s=5.0), agent.latest_status()
     seq = agent.latest_status().seq
     assert wait_until(lambda: agent.latest_status().seq >= seq + 2, timeout_s=2.0)  # still publishing status
     assert agent.proc.poll() is None
-    assert agent.latest_status().state == "RUNNING"  # the good frames kept coming in between
+    assert agent.wait_state("RUNNING", timeout_s=3.0), agent.log()  # good frames again (it may have held)
     # Logged by topic with the last error, at most a line a second: not one line per payload.
     assert wait_until(lambda: "mission 1" in agent.log(), timeout_s=3.0), agent.log()
     lines = [ln for ln in agent.log().splitlines() if "malformed payload(s)" in ln]
@@ -503,7 +521,7 @@ def test_a_stream_of_malformed_frames_is_counted_while_the_agent_keeps_running(a
         t.join()
     agent.feed_frames.set()
     assert agent.wait_state("RUNNING", timeout_s=3.0), agent.log()
-    assert agent.latest_status().malformed > n + 1
+    assert agent.latest_status().malformed > want
 
 
 @pytest.mark.slow

@@ -219,7 +219,7 @@ def test_the_agent_and_lockstep_send_the_same_commands_on_the_same_frames(config
         clock.t_ns = frame.t_ns
         for agent, want in zip(agents, ours, strict=True):
             agent._last_heartbeat_ns = clock.t_ns  # mission control's heartbeat
-            agent._slot.put((frame, clock.t_ns))
+            agent._slot.put(protocol.encode(frame), clock.t_ns)
             agent._tick(clock.now_ns())
             cmd = protocol.decode_robot_command(agent._cmd_pub.payloads[-1])
             assert cmd.mode == "run", agent.machine.state

@@ -78,6 +78,7 @@ ONBOARD_ONLY = {
     ("init",),
     ("keys", "new"),
     ("keys", "acl"),
+    ("keys", "robots"),
     ("router",),
     ("onboard",),
     ("bench", "onboard"),
@@ -222,7 +223,12 @@ def test_every_requirement_of_an_extra_is_mapped_to_it():
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"][
         "optional-dependencies"
     ]
-    import_name = {"eclipse-zenoh": "zenoh", "pyyaml": "yaml", "pytest-timeout": "pytest_timeout"}
+    import_name = {
+        "eclipse-zenoh": "zenoh",
+        "pyyaml": "yaml",
+        "pytest-timeout": "pytest_timeout",
+        "pytest-xdist": "xdist",
+    }
     tools = {"ruff"}  # run as a program, never imported
     for extra, requirements in extras.items():
         for requirement in requirements:

@@ -352,10 +352,24 @@ def test_bad_body_is_rejected(edit):
 
 @pytest.mark.parametrize("msg", MESSAGES, ids=lambda m: type(m).__name__)
 def test_missing_or_unknown_field_is_rejected(msg):
+    optional = {"source"} if type(msg) is MocapFrame else set()  # frames recorded before it lack it
     for field in protocol.to_obj(msg):
-        if field != "v":
+        if field != "v" and field not in optional:
             reject(type(msg), mutated(msg, lambda o, f=field: o.pop(f)))
     reject(type(msg), mutated(msg, lambda o: o.update(extra=0)))
+
+
+def test_a_mocap_frame_names_its_source_and_one_without_it_reads_as_unnamed():
+    f = frame()
+    assert protocol.decode_mocap_frame(protocol.encode(f)).source == "test"
+    old = mutated(f, lambda o: o.pop("source"))  # as recorded before frames had a source
+    assert protocol.decode_mocap_frame(old).source == ""
+    unnamed = protocol.encode(MocapFrame(f.seq, f.t_ns, f.bodies))
+    assert b"source" not in unnamed  # left out: the canonical bytes of older frames are unchanged
+    for ok in ("bridge:lab-host.local:4242", "plant"):
+        assert protocol.decode_mocap_frame(mutated(f, lambda o, s=ok: o.update(source=s))).source == ok
+    for bad in ("bridge host", ":x", "x" * 129, 1):
+        assert "$.source" in str(reject(MocapFrame, mutated(f, lambda o, s=bad: o.update(source=s))))
 
 
 def test_a_duplicate_field_reads_last_wins_and_cannot_alter_a_signed_command():
@@ -537,7 +551,16 @@ def test_malformed_envelope_is_a_decode_error_not_an_auth_error():
 
 
 def test_all_auth_reasons_are_listed():
-    assert set(protocol.AUTH_REASONS) == {"bad_mac", "replayed", "stale", "future", "wrong_fleet"}
+    assert set(protocol.AUTH_REASONS) == {
+        "bad_mac",
+        "replayed",
+        "stale",
+        "future",
+        "wrong_fleet",
+        "unsigned",
+        "unknown_robot",
+        "wrong_robot",
+    }
     assert set(protocol.AUTH_REASONS).isdisjoint(protocol.DECODE_REASONS)
 
 

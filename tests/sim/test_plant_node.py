@@ -4,6 +4,7 @@ control and mission-state topics act, bad commands are counted, SIGTERM exits cl
 from __future__ import annotations
 
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -14,8 +15,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from onboard import keys, protocol
+from onboard import config, keys, protocol, robot_auth
 from onboard.clock import ScaledClock
+from onboard.config import load_fleet
 from onboard.errors import ConfigError
 from onboard.protocol import RobotCommand
 from sim.plant import PlantControl, decode_truth, encode_control
@@ -25,6 +27,16 @@ from tests.messages import mission_state
 pytestmark = pytest.mark.slow
 
 FLEET = "demo"  # deploy/fleet.yaml
+
+
+def signed(cmd: RobotCommand) -> bytes:
+    """A command as its agent sends it: with the MAC under the robot's key (deploy/fleet.yaml: derived from
+    the demo fleet key)."""
+    fleet = load_fleet(REPO_ROOT / "deploy" / "fleet.yaml")
+    key = robot_auth.derive_robot_key(config.fleet_key(fleet, allow_dev=True), cmd.robot_id)
+    return robot_auth.sign(cmd, key)
+
+
 # Clear of each other, of r1's path along y = 0 and of the obstacles at (0.4, 0.3) and (-0.5, -0.4).
 START = {
     "r1": [-0.6, 0.0],
@@ -118,7 +130,7 @@ def send_commands(session: zenoh.Session, robot: str, v, seconds: float, seq0: i
     seq = seq0
     end = time.monotonic() + seconds
     while time.monotonic() < end:
-        pub.put(protocol.encode(RobotCommand(seq, time.time_ns(), robot, 1, v, "run")))
+        pub.put(signed(RobotCommand(seq, time.time_ns(), robot, 1, v, "run")))
         seq += 1
         time.sleep(0.1)
     pub.undeclare()
@@ -146,6 +158,33 @@ def test_a_command_moves_its_robot_in_the_raw_mocap_and_others_stay(plant):
     assert all(f.t_ns - first.t_ns == (f.seq - first.seq) * 10_000_000 for f in plant.frames)
     assert [f.seq for f in plant.frames] == sorted(f.seq for f in plant.frames)
     assert {b.name for b in plant.frames[-1].bodies} == {"r1", "r2", "r3", "r4", "r5", "r6", "t1", "t2"}
+
+
+def test_forged_replayed_and_another_robots_commands_leave_an_idle_robot_within_1_cm(plant):
+    x0, y0 = plant.position("r1")
+    fleet = load_fleet(REPO_ROOT / "deploy" / "fleet.yaml")
+    r2_key = robot_auth.derive_robot_key(config.fleet_key(fleet, allow_dev=True), "r2")
+    pub = plant.session.declare_publisher(keys.robot_cmd(FLEET, "r1"))
+    end = time.monotonic() + 1.0
+    seq = 0
+    while time.monotonic() < end:  # 3 m/s at 20 Hz, three ways
+        now = time.time_ns()
+        pub.put(protocol.encode(RobotCommand(seq, now, "r1", 1, (3.0, 0.0), "run")))  # unsigned
+        pub.put(robot_auth.sign(RobotCommand(seq, now, "r1", 1, (3.0, 0.0), "run"), r2_key))  # r2's key
+        pub.put(signed(RobotCommand(seq, now - 3_000_000_000, "r1", 1, (3.0, 0.0), "run")))  # captured 3 s ago
+        seq += 1
+        time.sleep(0.05)
+    time.sleep(0.3)
+    x1, y1 = plant.position("r1")
+    assert math.hypot(x1 - x0, y1 - y0) < 0.01
+    assert wait_until(lambda: plant.truths and plant.truths[-1]["counts"]["commands_rejected"] >= 3 * seq - 3)
+    assert plant.truths[-1]["counts"]["commands"] == 0
+    send_commands(plant.session, "r1", (0.5, 0.0), 0.5)  # its own agent's commands still move it
+    assert plant.position("r1")[0] - x0 > 0.1
+    plant.proc.send_signal(signal.SIGTERM)
+    plant.proc.wait(5)
+    lines = [ln for ln in plant.proc.stderr.read().splitlines() if "command rejected (" in ln]
+    assert 1 <= len(lines) <= 3  # about 60 rejections, one line a second at most
 
 
 def test_control_topic_occludes_bad_commands_are_counted_and_targets_wait_for_the_mission(plant):
@@ -200,7 +239,7 @@ def test_a_scaled_clock_runs_the_plant_faster_than_real_time(start_plant):
     x0 = plant.position("r1")[0]
     pub = plant.session.declare_publisher(keys.robot_cmd(FLEET, "r1"))
     for seq in range(5):  # 10 Hz of clock time for 0.5 clock seconds
-        pub.put(protocol.encode(RobotCommand(seq, clock.now_ns(), "r1", 1, (0.5, 0.0), "run")))
+        pub.put(signed(RobotCommand(seq, clock.now_ns(), "r1", 1, (0.5, 0.0), "run")))
         clock.sleep(0.1)
     # 0.5 clock s at up to 0.5 m/s, less the lag (and ~0.3 s of coasting before it brakes)
     assert wait_until(lambda: plant.position("r1")[0] - x0 > 0.2, timeout_s=1.0)
