@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard import keys, protocol
+from onboard import keys, protocol, robot_auth
 from onboard.agent import ALIVE_ROLE, LATENCY_WINDOW
 from onboard.clock import RealClock
 from onboard.config import check_compatible, fleet_key, load_fleet, load_mission
@@ -336,8 +336,9 @@ def tick_stages(
     """Where one agent tick's compute goes, in this process, back to back: the agent's own steps on frames
     of every fleet body (random positions and velocities, 10 ms apart), each timed: decode the frame,
     estimate velocities, split it into the robot's view, the agent's control step (`controller`: observation,
-    velocity setpoint and safety layer; `inference`: its actor call, as the step measures it), encode the
-    command. The step runs as the bench's agent runs it (tick on frame), on frames 2 ms old. `total` is the
+    velocity setpoint and safety layer; `inference`: its actor call, as the step measures it), encode and
+    sign the command (`onboard.robot_auth`, as the agent does). The step runs as the bench's agent runs it
+    (tick on frame), on frames 2 ms old. `total` is the
     sum per tick. baseline_decode: another decoder, timed on the same payloads just before (`decode_baseline`,
     outside the total)."""
     import time
@@ -348,6 +349,7 @@ def tick_stages(
     from onboard.protocol import RobotCommand
 
     robot = fleet.robot(robot_id)
+    cmd_key = robot_auth.derive_robot_key(bytes(32), robot_id)  # any key: the cost is the same
     model = PolicyModel(model_path, manifest_path)
     reader, velocities = FrameReader(robot, fleet, mission), VelocityEstimator()
     now_ns = [0]  # the clock the step reads: each frame's capture time + 2 ms
@@ -383,7 +385,7 @@ def tick_stages(
         now_ns[0] = frame.t_ns + 2_000_000
         step = controller.step(view, frame.t_ns)
         t.append(clock())
-        protocol.encode(RobotCommand(n, step.t_ns, robot.id, step.action, step.velocity_mps, "run"))
+        robot_auth.sign(RobotCommand(n, step.t_ns, robot.id, step.action, step.velocity_mps, "run"), cmd_key)
         t.append(clock())
         stages = np.diff(t) * 1e-3
         times[n] = (*stages[:3], stages[3] - step.inference_us, step.inference_us, stages[4])

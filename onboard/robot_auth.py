@@ -63,8 +63,11 @@ def robot_mac(msg: RobotCommand | RobotStatus, key: bytes) -> str:
 
 
 def sign(msg: RobotCommand | RobotStatus, key: bytes) -> bytes:
-    """The wire bytes of `msg` with its MAC under `key`."""
-    return encode(msgspec.structs.replace(msg, mac=robot_mac(msg, key)))
+    """The wire bytes of `msg` with its MAC under `key`. The message is checked as `encode` checks it (once:
+    adding a MAC of the right form keeps it valid), and its canonical bytes are what the MAC covers."""
+    bare = msgspec.structs.replace(msg, mac="") if msg.mac else msg
+    mac = hmac.new(key, _DOMAINS[type(msg)] + encode(bare), hashlib.sha256).hexdigest()
+    return canonical(msgspec.structs.replace(bare, mac=mac))
 
 
 class RobotKeys:
