@@ -418,21 +418,9 @@ def fleet_key(cfg: FleetConfig, allow_dev: bool = False) -> bytes:
     inject its key without editing files, and a forgotten demo key file is never used over it), else from
     auth.key_file. Raises ConfigError when neither yields a valid key, and when the key is the public demo key
     under `backend: real` unless allow_dev (`--dev`): anyone with the repository can sign with that key."""
-    source = fleet_key_source(cfg)
-    if source.startswith("env "):
-        origin = f"environment variable {cfg.auth.key_env} (auth.key_env of {cfg.source})"
-        key = _parse_key(os.environ[cfg.auth.key_env], origin)
-    else:
-        assert cfg.auth.key_file is not None
-        try:
-            text = cfg.auth.key_file.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            why = getattr(exc, "strerror", None) or "not a UTF-8 text file"
-            raise ConfigError(
-                f"{cfg.source}: auth.key_file: cannot read {cfg.auth.key_file}: {why}"
-            ) from None
-        origin = f"{cfg.auth.key_file} (auth.key_file of {cfg.source})"
-        key = _parse_key(text, origin)
+    fleet_key_source(cfg)  # ConfigError when there is neither
+    key, origin = _key_from(cfg, "key_env", "key_file")
+    assert key is not None  # fleet_key_source found the variable or the file
     if cfg.backend == "real" and not allow_dev and is_dev_key(key):
         raise ConfigError(
             f"{origin}: the public demo key, refused under backend: real (anyone with the repository can sign "
@@ -441,22 +429,29 @@ def fleet_key(cfg: FleetConfig, allow_dev: bool = False) -> bytes:
     return key
 
 
+def _key_from(cfg: FleetConfig, env_field: str, file_field: str) -> tuple[bytes | None, str]:
+    """(key, where it came from) by the auth section's variable `env_field` when it is set, else its file
+    `file_field`; (None, "") when that is null. Raises ConfigError naming the variable or file."""
+    env = getattr(cfg.auth, env_field)
+    if os.environ.get(env):
+        origin = f"environment variable {env} (auth.{env_field} of {cfg.source})"
+        return _parse_key(os.environ[env], origin), origin
+    path = getattr(cfg.auth, file_field)
+    if path is None:
+        return None, ""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        why = getattr(exc, "strerror", None) or "not a UTF-8 text file"
+        raise ConfigError(f"{cfg.source}: auth.{file_field}: cannot read {path}: {why}") from None
+    origin = f"{path} (auth.{file_field} of {cfg.source})"
+    return _parse_key(text, origin), origin
+
+
 def estop_key(cfg: FleetConfig) -> bytes | None:
     """The fleet's e-stop-only key (auth.estop_key_env when set, else auth.estop_key_file), None when the
     fleet has none. Raises ConfigError when the named one is not a valid key."""
-    if os.environ.get(cfg.auth.estop_key_env):
-        origin = f"environment variable {cfg.auth.estop_key_env} (auth.estop_key_env of {cfg.source})"
-        return _parse_key(os.environ[cfg.auth.estop_key_env], origin)
-    if cfg.auth.estop_key_file is None:
-        return None
-    try:
-        text = cfg.auth.estop_key_file.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        why = getattr(exc, "strerror", None) or "not a UTF-8 text file"
-        raise ConfigError(
-            f"{cfg.source}: auth.estop_key_file: cannot read {cfg.auth.estop_key_file}: {why}"
-        ) from None
-    return _parse_key(text, f"{cfg.auth.estop_key_file} (auth.estop_key_file of {cfg.source})")
+    return _key_from(cfg, "estop_key_env", "estop_key_file")[0]
 
 
 # --- Fleet and mission together -----------------------------------------------------------------------------

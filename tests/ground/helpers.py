@@ -13,6 +13,7 @@ import argparse
 import json
 import queue
 import secrets
+import signal
 import subprocess
 import sys
 import threading
@@ -135,7 +136,9 @@ class FakeAgent:
         self.ignore = ignore
         self.status_period_s = 1.0 / status_hz
         self._verifier = MissionVerifier(key, fleet=fleet)
-        self._robot_key = robot_auth.derive_robot_key(key, robot_id)  # the fleets here keep robot_keys derived
+        self._robot_key = robot_auth.derive_robot_key(
+            key, robot_id
+        )  # the fleets here keep robot_keys derived
         self._inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._quit = threading.Event()
         if zenoh_config is not None:
@@ -259,3 +262,33 @@ def _agent_main(argv: list[str]) -> int:
 if __name__ == "__main__":
     if sys.argv[1:2] == ["agent"]:
         sys.exit(_agent_main(sys.argv[2:]))
+
+
+def start_real_agents(
+    files: Files, model: tuple[Path, Path], folder: Path, ids
+) -> dict[str, subprocess.Popen]:
+    """`meca onboard` processes for `ids` with the fleet and mission of `files` and model (ONNX, manifest);
+    each logs to folder/<id>.log."""
+    model_path, manifest = model
+    procs = {}
+    for rid in ids:
+        args = ["onboard", "--robot", rid, "--fleet", str(files.fleet), "--mission", str(files.mission)]
+        args += ["--model", str(model_path), "--manifest", str(manifest)]
+        with open(folder / f"{rid}.log", "w") as log:  # the child has its own copy
+            procs[rid] = subprocess.Popen(
+                [sys.executable, "-m", "onboard.cli", *args], cwd=REPO_ROOT, stdout=log, stderr=log
+            )
+    return procs
+
+
+def stop_processes(procs: dict[str, subprocess.Popen]) -> None:
+    """SIGTERM every process still running, then wait up to 10 s each, SIGKILL what is left."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs.values():
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

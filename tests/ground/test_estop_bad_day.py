@@ -7,9 +7,6 @@ exiting non-zero while a robot still runs."""
 from __future__ import annotations
 
 import secrets
-import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -18,38 +15,20 @@ import pytest
 
 from onboard import keys, protocol, robot_auth
 from onboard.auth import MissionSigner
-from tests.conftest import REPO_ROOT, wait_until
-from tests.ground.helpers import FLEET, FakeAgent, client_session, write_files
+from tests.conftest import wait_until
+from tests.ground.helpers import (
+    FLEET,
+    FakeAgent,
+    client_session,
+    start_real_agents,
+    stop_processes,
+    write_files,
+)
 from tests.ground.test_mission_cli import IDS3, meca, mission_args, model  # noqa: F401 - model: a fixture
 from tests.ground.test_station import StateWatch
 from tests.messages import robot_status
 
 pytestmark = pytest.mark.slow
-
-
-def _start_agents(files, model_paths, tmp_path: Path) -> dict[str, subprocess.Popen]:
-    model_path, manifest = model_paths
-    procs = {}
-    for rid in IDS3:
-        args = ["onboard", "--robot", rid, "--fleet", str(files.fleet), "--mission", str(files.mission)]
-        args += ["--model", str(model_path), "--manifest", str(manifest)]
-        with open(tmp_path / f"{rid}.log", "w") as log:
-            procs[rid] = subprocess.Popen(
-                [sys.executable, "-m", "onboard.cli", *args], cwd=REPO_ROOT, stdout=log, stderr=log
-            )
-    return procs
-
-
-def _stop(procs: dict[str, subprocess.Popen]) -> None:
-    for p in procs.values():
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs.values():
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 def _all_alive(watch: StateWatch, procs, tmp_path: Path) -> None:
@@ -70,7 +49,7 @@ def _states(watch: StateWatch) -> dict[str, str | None]:
 def test_an_estop_from_a_skewed_or_restarted_console_stops_every_real_agent(hub, tmp_path, model, console):  # noqa: F811
     files = write_files(tmp_path, hub.port, n_robots=3, n_targets=1)
     watch = StateWatch(hub.port, IDS3)
-    procs = _start_agents(files, model, tmp_path)
+    procs = start_real_agents(files, model, tmp_path, IDS3)
     sender = client_session(hub.port)
     try:
         _all_alive(watch, procs, tmp_path)
@@ -97,7 +76,7 @@ def test_an_estop_from_a_skewed_or_restarted_console_stops_every_real_agent(hub,
         pub.undeclare()
     finally:
         sender.close()
-        _stop(procs)
+        stop_processes(procs)
         watch.close()
 
 
@@ -109,7 +88,7 @@ def test_a_console_without_the_fleet_key_stops_the_fleet_with_the_estop_key(hub,
     console = tmp_path / "console.yaml"  # the console's: the same fleet, no fleet key
     console.write_text(text.replace("key_file: fleet.key", "key_file: absent.key"))
     watch = StateWatch(hub.port, IDS3)
-    procs = _start_agents(files, model, tmp_path)
+    procs = start_real_agents(files, model, tmp_path, IDS3)
     try:
         _all_alive(watch, procs, tmp_path)
         rc, out = meca("mission", "start", "--fleet", str(console), "--mission", str(files.mission))
@@ -122,7 +101,7 @@ def test_a_console_without_the_fleet_key_stops_the_fleet_with_the_estop_key(hub,
             watch
         )
     finally:
-        _stop(procs)
+        stop_processes(procs)
         watch.close()
 
 

@@ -11,8 +11,6 @@ import io
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,8 +18,16 @@ import pytest
 
 from ground.station import StationOptions
 from onboard.cli import main
-from tests.conftest import REPO_ROOT, wait_until
-from tests.ground.helpers import FakeAgent, Files, start_agent_process, wait_ready, write_files
+from tests.conftest import wait_until
+from tests.ground.helpers import (
+    FakeAgent,
+    Files,
+    start_agent_process,
+    start_real_agents,
+    stop_processes,
+    wait_ready,
+    write_files,
+)
 from tests.ground.test_station import StateWatch, Station
 
 pytestmark = pytest.mark.slow
@@ -202,17 +208,9 @@ def model(tmp_path_factory):
 
 def test_real_agents_estop_with_one_killed_reports_it_lost_and_the_others_latch_estop(hub, tmp_path, model):
     files = write_files(tmp_path, hub.port, n_robots=3, n_targets=1)
-    model_path, manifest = model
-    procs: dict[str, subprocess.Popen] = {}
     watch = StateWatch(hub.port, IDS3)
+    procs = start_real_agents(files, model, tmp_path, IDS3)
     try:
-        for rid in IDS3:
-            args = ["onboard", "--robot", rid, "--fleet", str(files.fleet), "--mission", str(files.mission)]
-            args += ["--model", str(model_path), "--manifest", str(manifest)]
-            with open(tmp_path / f"{rid}.log", "w") as log:  # the child has its own copy
-                procs[rid] = subprocess.Popen(
-                    [sys.executable, "-m", "onboard.cli", *args], cwd=REPO_ROOT, stdout=log, stderr=log
-                )
         alive = lambda: (watch.state(), watch.roster.health())[1] == dict.fromkeys(IDS3, "alive")  # noqa: E731
         ok = wait_until(lambda: alive() or any(p.poll() is not None for p in procs.values()), timeout_s=60.0)
         logs = {r: Path(tmp_path / f"{r}.log").read_text() for r in IDS3}
@@ -226,13 +224,5 @@ def test_real_agents_estop_with_one_killed_reports_it_lost_and_the_others_latch_
         snap = watch.roster.snapshot()
         assert snap["r1"].state == "ESTOP" and snap["r2"].state == "ESTOP", snap
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes(procs)
         watch.close()
