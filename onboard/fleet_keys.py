@@ -112,11 +112,12 @@ def _keys_acl(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.HelpFormatter]) -> None:
     keys = sub.add_parser(
         "keys",
-        help="make a fleet key, or the zenoh router's access control per robot",
+        help="make a fleet key, robot keys, or the zenoh router's access control per robot",
         formatter_class=formatter_class,
         description=(
-            "Fleet keys: the HMAC-SHA256 key that signs mission commands (keys new), and the zenoh router\n"
-            "config that gives each robot's certificate the right to publish its own keys only (keys acl)."
+            "Fleet keys: the HMAC-SHA256 key that signs mission commands (keys new), one key per robot for its\n"
+            "commands and statuses (keys robots), and the zenoh router config that gives each robot's\n"
+            "certificate the right to publish its own keys only (keys acl)."
         ),
     )
     ks = keys.add_subparsers(dest="keys_command", required=True, metavar="COMMAND")
