@@ -445,7 +445,26 @@ def _key_from(cfg: FleetConfig, env_field: str, file_field: str) -> tuple[bytes 
         why = getattr(exc, "strerror", None) or "not a UTF-8 text file"
         raise ConfigError(f"{cfg.source}: auth.{file_field}: cannot read {path}: {why}") from None
     origin = f"{path} (auth.{file_field} of {cfg.source})"
-    return _parse_key(text, origin), origin
+    key = _parse_key(text, origin)
+    check_private(path, key, origin)
+    return key, origin
+
+
+def check_private(path: Path, key: bytes, origin: str) -> None:
+    """Refuse a key file that other users may read (group or other permission bits): on a shared robot
+    computer they could sign with it. The public demo key is exempt, as everyone has it anyway (and it is
+    refused under backend: real unless --dev)."""
+    if os.name != "posix" or is_dev_key(key):
+        return
+    try:
+        mode = path.stat().st_mode & 0o777
+    except OSError:
+        return  # it was just read: a race with its removal is no permission problem
+    if mode & 0o077:
+        raise ConfigError(
+            f"{origin}: readable by other users (mode {mode:04o}): a key must be private to its owner; "
+            f"run: chmod 600 {path}"
+        )
 
 
 def estop_key(cfg: FleetConfig) -> bytes | None:

@@ -81,7 +81,7 @@ class RobotKeys:
     def load(cls, setting: str | Path, fleet_key: bytes, robot_ids: Iterable[str]) -> RobotKeys:
         """The keys of `robot_ids` by `auth.robot_keys`: "derived", or a folder of <robot id>.key hex files
         (one that is missing or not a valid key raises ConfigError naming it)."""
-        from onboard.config import _parse_key
+        from onboard.config import _parse_key, check_private
 
         ids = list(robot_ids)
         if str(setting) == DERIVED:
@@ -95,6 +95,7 @@ class RobotKeys:
             except OSError as exc:
                 raise ConfigError(f"robot key of {r}: cannot read {path}: {exc.strerror or exc}") from None
             out[r] = _parse_key(text, str(path))  # a ConfigError naming the file when it is no valid key
+            check_private(path, out[r], str(path))
         return cls(out, f"files in {folder}")
 
     def for_robot(self, robot_id: str) -> bytes:

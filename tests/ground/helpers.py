@@ -63,6 +63,7 @@ def write_files(
     folder.mkdir(parents=True, exist_ok=True)
     key = secrets.token_bytes(32)
     (folder / "fleet.key").write_text(key.hex() + "\n")
+    (folder / "fleet.key").chmod(0o600)  # agents refuse a key others may read
     (folder / "client.json5").write_text(client_json5(port))
     bodies = bodies or {}
     robots = []

@@ -83,6 +83,7 @@ def test_an_estop_from_a_skewed_or_restarted_console_stops_every_real_agent(hub,
 def test_a_console_without_the_fleet_key_stops_the_fleet_with_the_estop_key(hub, tmp_path, model, capfd):  # noqa: F811
     files = write_files(tmp_path, hub.port, n_robots=3, n_targets=1)
     (tmp_path / "estop.key").write_text(secrets.token_hex(32) + "\n")
+    (tmp_path / "estop.key").chmod(0o600)
     text = files.fleet.read_text().replace("auth: {", "auth: {estop_key_file: estop.key, ")
     files.fleet.write_text(text)  # the agents' fleet file
     console = tmp_path / "console.yaml"  # the console's: the same fleet, no fleet key

@@ -66,6 +66,7 @@ def test_time_and_seq_must_grow_and_an_old_command_is_refused_by_a_restarted_rec
 
 def test_robot_keys_from_a_folder_and_a_missing_one_is_named(tmp_path):
     (tmp_path / "r1.key").write_text(secrets.token_bytes(32).hex() + "\n")
+    (tmp_path / "r1.key").chmod(0o600)
     keys = RobotKeys.load(tmp_path, FLEET_KEY, ["r1"])
     assert "r1" in keys and keys.for_robot("r1") != derive_robot_key(FLEET_KEY, "r1")
     with pytest.raises(ConfigError, match="r2.key"):
@@ -125,3 +126,42 @@ def test_meca_keys_robots_writes_a_private_key_per_robot_that_the_fleet_file_can
     again = meca("keys", "robots", "--fleet", str(ROOT / "deploy" / "fleet.yaml"), str(tmp_path / "rk"))
     assert again.returncode == 2 and "exist; give --force" in again.stderr
     assert RobotKeys.load(tmp_path / "rk", FLEET_KEY, ["r1"]).for_robot("r1") == keys.for_robot("r1")
+
+
+def test_a_key_file_other_users_may_read_is_refused_and_the_public_demo_key_is_not(tmp_path):
+    import shutil
+
+    from tests.cli import ROOT, meca
+
+    key = tmp_path / "lab.key"
+    key.write_text(secrets.token_hex(32) + "\n")
+    key.chmod(0o644)
+    fleet = (ROOT / "deploy" / "fleet.yaml").read_text().replace("key_file: keys/dev.key", f"key_file: {key}")
+    (tmp_path / "fleet.yaml").write_text(fleet)
+    for name in ("mission.yaml", "zenoh", "models"):
+        src = ROOT / "deploy" / name
+        (shutil.copytree if src.is_dir() else shutil.copy)(src, tmp_path / name)
+    check = (
+        "config",
+        "check",
+        "--fleet",
+        str(tmp_path / "fleet.yaml"),
+        "--mission",
+        str(tmp_path / "mission.yaml"),
+    )
+    refused = meca(*check)
+    assert refused.returncode == 2
+    assert refused.stderr.strip().splitlines() == [
+        f"meca: error: {key} (auth.key_file of {tmp_path / 'fleet.yaml'}): readable by other users (mode 0644): "
+        f"a key must be private to its owner; run: chmod 600 {key}"
+    ]
+    key.chmod(0o600)
+    assert meca(*check).returncode == 0
+    (tmp_path / "rk").mkdir()
+    (tmp_path / "rk" / "r1.key").write_text(secrets.token_hex(32) + "\n")
+    (tmp_path / "rk" / "r1.key").chmod(0o640)
+    with pytest.raises(ConfigError, match="r1.key: readable by other users"):
+        RobotKeys.load(tmp_path / "rk", FLEET_KEY, ["r1"])
+    demo = ROOT / "deploy" / "keys" / "dev.key"
+    assert demo.stat().st_mode & 0o044  # the repository's public key, readable by all, is still read
+    assert meca("config", "check").returncode == 0
