@@ -125,6 +125,33 @@ def _check_metadata(path: Path, meta: Mapping[str, str], expected_layout: int) -
             raise ModelError(f"{path}: model metadata {key}={meta.get(key)} is not a pad size")
 
 
+def ort_session(path: Path):
+    """An onnxruntime CPU session of the model file `path`, one thread, sequential: for one robot's
+    observation the latency is call overhead, not arithmetic, and the agent shares its computer with the
+    zenoh threads. Raises one of `ort_load_errors()` for a file onnxruntime cannot load."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    return ort.InferenceSession(path.read_bytes(), sess_options=options, providers=["CPUExecutionProvider"])
+
+
+def ort_load_errors() -> tuple[type[Exception], ...]:
+    """The onnxruntime exceptions of a model file it cannot load (not a model, a broken graph, ...)."""
+    from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
+
+    return (
+        ort_errors.Fail,
+        ort_errors.InvalidArgument,
+        ort_errors.InvalidProtobuf,
+        ort_errors.InvalidGraph,
+        ort_errors.NotImplemented,
+        ort_errors.RuntimeException,
+    )
+
+
 class PolicyModel:
     """A checked ONNX policy: `act` for one robot's observation, `act_batch` for many.
 
@@ -139,9 +166,6 @@ class PolicyModel:
         manifest: str | os.PathLike | None = None,
         expected_layout: int = spec.OBS_LAYOUT_VERSION,
     ) -> None:
-        import onnxruntime as ort
-        from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
-
         self.path = Path(path)
         if not self.path.is_file():
             raise ModelError(f"{self.path}: no such model file")
@@ -149,24 +173,9 @@ class PolicyModel:
         self.manifest_entry = (
             None if manifest is None else _check_manifest(self.path, self.sha256, Path(manifest))
         )
-        options = ort.SessionOptions()
-        # One thread, sequential: for one robot's observation the latency is call overhead, not arithmetic,
-        # and the agent shares its computer with the zenoh threads.
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         try:
-            self._session = ort.InferenceSession(
-                self.path.read_bytes(), sess_options=options, providers=["CPUExecutionProvider"]
-            )
-        except (
-            ort_errors.Fail,
-            ort_errors.InvalidArgument,
-            ort_errors.InvalidProtobuf,
-            ort_errors.InvalidGraph,
-            ort_errors.NotImplemented,
-            ort_errors.RuntimeException,
-        ) as exc:
+            self._session = ort_session(self.path)
+        except ort_load_errors() as exc:
             raise ModelError(f"{self.path}: onnxruntime cannot load it ({str(exc).splitlines()[0]})") from exc
         self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         _check_metadata(self.path, self.metadata, expected_layout)

@@ -48,11 +48,13 @@ def _slots(
     ego_vel: np.ndarray,
     pad: int,
     exclude_self: bool = False,
+    radius: float = VISUAL_RADIUS_M,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fill `pad` slots per viewer with the visible entities, nearest first. Shared by both forms.
 
     src_pos, src_vel: (B, M, 2) entity positions [m] and velocities [m/s] (src_vel None: positions only);
     valid: (B, M) bool; ego_pos, ego_vel: (B, N, 2) the viewers. exclude_self: entity i is viewer i (robots).
+    radius: the visual radius [m]; math.inf makes every valid entity visible.
     Returns (slots (B, N, pad, F) float32 with F = 2 or 4: [p - p_i(, v - v_i)], mask (B, N, pad) float32).
     """
     b, m = src_pos.shape[:2]
@@ -67,7 +69,7 @@ def _slots(
     rel_x = src_pos[:, None, :, 0] - ego_pos[:, :, None, 0]  # (B, N, M): p_j - p_i
     rel_y = src_pos[:, None, :, 1] - ego_pos[:, :, None, 1]
     dist = np.sqrt(rel_x * rel_x + rel_y * rel_y)
-    visible = (dist <= VISUAL_RADIUS_M) & valid[:, None, :]
+    visible = (dist <= radius) & valid[:, None, :]
     if exclude_self:
         visible &= ~np.eye(n, m, dtype=bool)
     # Invisible entities sort after every visible one; the stable sort keeps index order for equal distances.
@@ -185,12 +187,16 @@ def build_observations(
     robot_valid: np.ndarray | None = None,
     target_valid: np.ndarray | None = None,
     obstacle_valid: np.ndarray | None = None,
+    *,
+    radius: float = VISUAL_RADIUS_M,
 ) -> dict[str, np.ndarray]:
     """Every robot's observation for a batch of worlds (the vectorized env's form).
 
     robot_pos, robot_vel: (B, N, 2); target_pos, target_vel: (B, K0, 2); obstacle_pos: (B, L0, 2), world
     frame, [m] and [m/s]. *_valid: (B, count) bool or None (all valid). Robot i's view excludes robot i.
     Returns float32 arrays with leading axes (B, N), equal number for number to `build_observation`.
+    radius: the visual radius [m], VISUAL_RADIUS_M as on the robot; math.inf gives the view without a
+    radius (`sim.comm_policy.global_observations`).
     """
     r_pad, k_pad, l_pad = (int(p) for p in pads)
     rp = np.asarray(robot_pos, dtype=np.float64)
@@ -201,9 +207,13 @@ def build_observations(
     b, n = rp.shape[:2]
     k0, l0 = tp.shape[1], op.shape[1]
 
-    robots, robots_mask = _slots(rp, rv, _as_valid(robot_valid, (b, n)), rp, rv, r_pad, exclude_self=True)
-    targets, targets_mask = _slots(tp, tv, _as_valid(target_valid, (b, k0)), rp, rv, k_pad)
-    obstacles, obstacles_mask = _slots(op, None, _as_valid(obstacle_valid, (b, l0)), rp, rv, l_pad)
+    robots, robots_mask = _slots(
+        rp, rv, _as_valid(robot_valid, (b, n)), rp, rv, r_pad, exclude_self=True, radius=radius
+    )
+    targets, targets_mask = _slots(tp, tv, _as_valid(target_valid, (b, k0)), rp, rv, k_pad, radius=radius)
+    obstacles, obstacles_mask = _slots(
+        op, None, _as_valid(obstacle_valid, (b, l0)), rp, rv, l_pad, radius=radius
+    )
 
     return {
         "ego": np.concatenate([rp, rv], axis=-1).astype(np.float32),

@@ -29,6 +29,7 @@ per call; a row holds only what its robot has. Numpy and onnxruntime only (no to
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -64,36 +65,6 @@ ENCODER_INPUTS = ("ego", "targets", "targets_mask", "obstacles", "obstacles_mask
 ROUND_INPUTS = ("hidden", "ego", "neighbour_hidden", "neighbour_ego", "neighbour_mask")
 
 
-def _all_slots(
-    src_pos: np.ndarray,
-    src_vel: np.ndarray | None,
-    ego_pos: np.ndarray,
-    ego_vel: np.ndarray,
-    pad: int,
-    exclude_self: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Slots of onboard.observation with every entity visible: (B, N, pad, F) float32, (B, N, pad) mask."""
-    b, m = src_pos.shape[:2]
-    n = ego_pos.shape[1]
-    f = 2 if src_vel is None else 4
-    slots = np.zeros((b, n, pad, f), dtype=np.float32)
-    mask = np.zeros((b, n, pad), dtype=np.float32)
-    n_fill = min(pad, m - 1 if exclude_self else m)
-    if n_fill <= 0:
-        return slots, mask
-    rel = src_pos[:, None, :, :] - ego_pos[:, :, None, :]  # (B, N, M, 2): p_j - p_i
-    dist = np.sqrt(rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1])
-    if exclude_self:
-        dist = np.where(np.eye(n, m, dtype=bool), np.inf, dist)
-    order = np.argsort(dist, axis=-1, kind="stable")[..., :n_fill]  # nearest first, ties in index order
-    b_idx, i_idx = np.arange(b)[:, None, None], np.arange(n)[None, :, None]
-    slots[..., :n_fill, :2] = rel[b_idx, i_idx, order]
-    if src_vel is not None:
-        slots[..., :n_fill, 2:] = src_vel[b_idx, order] - ego_vel[:, :, None, :]
-    mask[..., :n_fill] = 1.0
-    return slots, mask
-
-
 def global_observations(
     robot_pos: np.ndarray,
     robot_vel: np.ndarray,
@@ -104,25 +75,13 @@ def global_observations(
 ) -> dict[str, np.ndarray]:
     """`onboard.observation.build_observations` without the visual radius: every entity fills a slot.
 
-    Same arguments, layout, slot order (nearest first) and float64 arithmetic; equal to it number for number
-    when every entity lies within D^o. A pad smaller than the entity count keeps the nearest ones.
+    Same arguments, layout, slot order (nearest first) and float64 arithmetic (it is that function with an
+    infinite radius); equal to it number for number when every entity lies within D^o. A pad smaller than
+    the entity count keeps the nearest ones.
     """
-    r_pad, k_pad, l_pad = (int(p) for p in pads)
-    rp, rv = np.asarray(robot_pos, np.float64), np.asarray(robot_vel, np.float64)
-    tp, tv = np.asarray(target_pos, np.float64), np.asarray(target_vel, np.float64)
-    op = np.asarray(obstacle_pos, np.float64)
-    robots, robots_mask = _all_slots(rp, rv, rp, rv, r_pad, exclude_self=True)
-    targets, targets_mask = _all_slots(tp, tv, rp, rv, k_pad)
-    obstacles, obstacles_mask = _all_slots(op, None, rp, rv, l_pad)
-    return {
-        "ego": np.concatenate([rp, rv], axis=-1).astype(np.float32),
-        "robots": robots,
-        "robots_mask": robots_mask,
-        "targets": targets,
-        "targets_mask": targets_mask,
-        "obstacles": obstacles,
-        "obstacles_mask": obstacles_mask,
-    }
+    return build_observations(
+        robot_pos, robot_vel, target_pos, target_vel, obstacle_pos, pads, radius=math.inf
+    )
 
 
 def team_view(obs: Mapping[str, np.ndarray], members: int) -> dict[str, np.ndarray]:
@@ -183,12 +142,9 @@ def neighbour_mask(ego: np.ndarray, robots_mask: np.ndarray, local: bool) -> np.
 
 
 def _session(path: Path):
-    import onnxruntime as ort
+    from onboard.model import ort_session
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    return ort.InferenceSession(path.read_bytes(), sess_options=options, providers=["CPUExecutionProvider"])
+    return ort_session(path)
 
 
 def _metadata(path: str | os.PathLike) -> dict[str, str]:
@@ -198,21 +154,14 @@ def _metadata(path: str | os.PathLike) -> dict[str, str]:
 def is_comm_model(path: str | os.PathLike) -> bool:
     """Whether `path` is the encoder file of an exported communication model (arch commc or commd); False
     for a missing or unreadable file, which `onboard.model.PolicyModel` then refuses with its own message."""
-    from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
+    from onboard.model import ort_load_errors
 
     p = Path(path)
     if not p.is_file():
         return False
     try:
         meta = _metadata(p)
-    except (
-        ort_errors.Fail,
-        ort_errors.InvalidArgument,
-        ort_errors.InvalidProtobuf,
-        ort_errors.InvalidGraph,
-        ort_errors.NotImplemented,
-        ort_errors.RuntimeException,
-    ):
+    except ort_load_errors():
         return False
     return meta.get(META_PART) == "encoder" and meta.get("arch") in ARCH_VIEWS
 

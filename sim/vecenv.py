@@ -290,26 +290,19 @@ class VecEnv:
         episodes `idx`."""
         w = self._world
         sel = slice(None) if idx is None else idx
-        if self.comm_view:
-            from sim.comm_policy import comm_observations
-
-            return comm_observations(
-                w.robot_pos[sel],
-                w.robot_vel[sel],
-                w.target_pos[sel],
-                w.target_vel[sel],
-                w.obstacle_pos[sel],
-                self.pads,
-                self.comm_view,
-            )
-        return build_observations(
+        # The builders' positional world arrays: robot and target positions and velocities, obstacles.
+        world = (
             w.robot_pos[sel],
             w.robot_vel[sel],
             w.target_pos[sel],
             w.target_vel[sel],
             w.obstacle_pos[sel],
-            self.pads,
         )
+        if self.comm_view:
+            from sim.comm_policy import comm_observations
+
+            return comm_observations(*world, self.pads, self.comm_view)
+        return build_observations(*world, self.pads)
 
     # --- episodes ------------------------------------------------------------------------------------------
 

@@ -44,7 +44,6 @@ from sim.comm_policy import (
 )
 from training.comm_actor import CommActor
 
-OPSET = 17
 # onnxruntime against torch, float32, after export
 _VERIFY_ATOL = 1e-4
 
@@ -129,33 +128,23 @@ def _dynamic_axes(names: tuple[str, ...]) -> dict[str, dict[int, str]]:
 
 
 def _export_part(module: nn.Module, part: str, hidden: int, tmp: str, meta: Mapping[str, str]) -> None:
-    import onnx
+    from training.export import write_onnx
 
     inputs, outputs = _IO[part]
     with warnings.catch_warnings():
-        # The TorchScript exporter is deprecated in favour of the dynamo one, which needs onnxscript.
-        warnings.simplefilter("ignore", DeprecationWarning)
         # SetLSTM's empty-set branch is a trace-time constant (the runner never feeds an empty set), and the
         # LSTM's batch and length stay dynamic: export_comm_onnx verifies other sizes than the trace's.
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
-        torch.onnx.export(
+        write_onnx(
             module,
             _example_args(part, hidden),
             tmp,
-            input_names=list(inputs),
-            output_names=list(outputs),
-            dynamic_axes=_dynamic_axes((*inputs, *outputs)),
-            opset_version=OPSET,
-            dynamo=False,
+            inputs,
+            outputs,
+            _dynamic_axes((*inputs, *outputs)),
+            meta,
         )
-    model = onnx.load(tmp)
-    del model.metadata_props[:]
-    for key, value in meta.items():
-        model.metadata_props.add(key=key, value=value)
-    model.producer_name = "meca export"
-    onnx.checker.check_model(model)
-    onnx.save(model, tmp)
 
 
 def export_comm_onnx(

@@ -150,8 +150,6 @@ def export_onnx(
     "auto" (default): fused where the actor has one. Arch commc / commd write three files, the encoder at
     `path` (training/comm_export.py).
     """
-    import onnx
-
     from training.fused import FusedPolicy, supports_fused
 
     missing = [k for k in METADATA_PADS if k not in pads]
@@ -184,28 +182,9 @@ def export_onnx(
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        with warnings.catch_warnings():
-            # The TorchScript exporter is deprecated in favour of the dynamo one, which needs onnxscript.
-            warnings.simplefilter("ignore", DeprecationWarning)
-            torch.onnx.export(
-                wrapper,
-                args,
-                tmp,
-                input_names=list(INPUT_NAMES),
-                output_names=list(OUTPUT_NAMES),
-                dynamic_axes=dynamic_axes,
-                opset_version=OPSET,
-                dynamo=False,
-            )
-        model = onnx.load(tmp)
         meta = build_metadata(actor, pads, train_config)
         meta["graph"] = graph
-        del model.metadata_props[:]
-        for key, value in meta.items():
-            model.metadata_props.add(key=key, value=value)
-        model.producer_name = "meca export"
-        onnx.checker.check_model(model)
-        onnx.save(model, tmp)
+        write_onnx(wrapper, args, tmp, INPUT_NAMES, OUTPUT_NAMES, dynamic_axes, meta)
         if verify:
             _verify(wrapper, tmp, {k: 2 * v for k, v in pads.items()})
             if wrapper is not reference:
@@ -214,6 +193,41 @@ def export_onnx(
     finally:
         Path(tmp).unlink(missing_ok=True)
     return meta
+
+
+def write_onnx(
+    module: nn.Module,
+    args: tuple[torch.Tensor, ...],
+    path: str,
+    input_names: tuple[str, ...],
+    output_names: tuple[str, ...],
+    dynamic_axes: dict[str, dict[int, str]],
+    metadata: Mapping[str, str],
+) -> None:
+    """Trace `module` on `args` to an ONNX file at `path` (TorchScript exporter, opset OPSET), replace its
+    metadata props with `metadata`, check it and save it there again."""
+    import onnx
+
+    with warnings.catch_warnings():
+        # The TorchScript exporter is deprecated in favour of the dynamo one, which needs onnxscript.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            module,
+            args,
+            path,
+            input_names=list(input_names),
+            output_names=list(output_names),
+            dynamic_axes=dynamic_axes,
+            opset_version=OPSET,
+            dynamo=False,
+        )
+    model = onnx.load(path)
+    del model.metadata_props[:]
+    for key, value in metadata.items():
+        model.metadata_props.add(key=key, value=value)
+    model.producer_name = "meca export"
+    onnx.checker.check_model(model)
+    onnx.save(model, path)
 
 
 def _verify(wrapper: nn.Module, path: str, pads: Mapping[str, int]) -> None:

@@ -263,6 +263,12 @@ def _delivered(heard: Heard, key: str, payload: bytes, send, timeout_s: float = 
     return wait_until(lambda: (send(), heard.has(key, payload))[1], timeout_s=timeout_s, interval_s=0.05)
 
 
+def _undeclare(*declared) -> None:
+    """Undeclare liveliness tokens, subscribers and publishers, in the order given."""
+    for entity in declared:
+        entity.undeclare()
+
+
 R1_CMD, R1_STATUS = "meca/demo/robot/r1/cmd", "meca/demo/robot/r1/status"
 R2_CMD, R2_STATUS = "meca/demo/robot/r2/cmd", "meca/demo/robot/r2/status"
 MISSION, MOCAP = "meca/demo/mission", "meca/demo/mocap"
@@ -289,10 +295,7 @@ def test_r1_commands_and_status_reach_the_ground_and_the_plant_and_the_ground_re
     mission, mocap = ground.declare_publisher(MISSION), ground.declare_publisher(MOCAP)
     assert _delivered(at_r1, MISSION, b"start", lambda: mission.put(b"start"))
     assert _delivered(at_r1, MOCAP, b"frame", lambda: mocap.put(b"frame"))
-    token.undeclare()
-    alive.undeclare()
-    for sub in subs:
-        sub.undeclare()
+    _undeclare(token, alive, *subs)
 
 
 @pytest.mark.slow
@@ -328,10 +331,7 @@ def test_r1_cannot_publish_r2_commands_or_statuses_nor_mission_or_mocap(connect)
     time.sleep(NEGATIVE_WAIT_S)
     assert at_ground.forged() == [] and at_plant.forged() == [] and at_r2.forged() == []
     assert "meca/demo/alive/robot/r2" not in [k for k, _ in forged_alive.samples]
-    token.undeclare()
-    alive.undeclare()
-    for sub in subs:
-        sub.undeclare()
+    _undeclare(token, alive, *subs)
 
 
 @pytest.mark.slow
@@ -392,6 +392,4 @@ def test_a_lab_certificate_with_an_unknown_name_connects_but_is_neither_heard_no
     # it hears neither the mission nor r1's commands (only its own puts, which zenoh delivers in the session)
     assert [s for s in at_unknown.samples if b"forged" not in s[1]] == []
     assert not [k for k, _ in at_ground.samples if "/r9/" in k or k.endswith("/r9")]
-    token.undeclare()
-    for sub in subs:
-        sub.undeclare()
+    _undeclare(token, *subs)
