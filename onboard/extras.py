@@ -33,6 +33,8 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "rich": "ground",
     "torch": "train",
     "onnx": "train",
+    "pettingzoo": "marl",
+    "gymnasium": "marl",
     "pytest": "dev",
     "pytest_timeout": "dev",
     "xdist": "dev",
