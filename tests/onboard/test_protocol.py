@@ -551,16 +551,9 @@ def test_malformed_envelope_is_a_decode_error_not_an_auth_error():
 
 
 def test_all_auth_reasons_are_listed():
-    assert set(protocol.AUTH_REASONS) == {
-        "bad_mac",
-        "replayed",
-        "stale",
-        "future",
-        "wrong_fleet",
-        "unsigned",
-        "unknown_robot",
-        "wrong_robot",
-    }
+    mission = "bad_mac replayed stale future wrong_fleet"  # onboard.auth
+    robot = "unsigned unknown_robot wrong_robot"  # onboard.robot_auth, besides bad_mac, replayed and stale
+    assert set(protocol.AUTH_REASONS) == set(f"{mission} {robot}".split())
     assert set(protocol.AUTH_REASONS).isdisjoint(protocol.DECODE_REASONS)
 
 

@@ -141,14 +141,8 @@ def test_a_key_file_other_users_may_read_is_refused_and_the_public_demo_key_is_n
     for name in ("mission.yaml", "zenoh", "models"):
         src = ROOT / "deploy" / name
         (shutil.copytree if src.is_dir() else shutil.copy)(src, tmp_path / name)
-    check = (
-        "config",
-        "check",
-        "--fleet",
-        str(tmp_path / "fleet.yaml"),
-        "--mission",
-        str(tmp_path / "mission.yaml"),
-    )
+    files = [str(tmp_path / name) for name in ("fleet.yaml", "mission.yaml")]
+    check = ("config", "check", "--fleet", files[0], "--mission", files[1])
     refused = meca(*check)
     assert refused.returncode == 2
     assert refused.stderr.strip().splitlines() == [
