@@ -33,6 +33,7 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "rich": "ground",
     "torch": "train",
     "onnx": "train",
+    "tensorboard": "train",
     "pettingzoo": "marl",
     "gymnasium": "marl",
     "pytest": "dev",

@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction, formatter_class: type) -> None:
         epilog=(
             "example:\n"
             "  meca train --config deploy/train/meca_rg.yaml --run-dir runs/meca_rg\n"
-            "  meca train --run-dir runs/meca_rg --resume --time-budget-min 60"
+            "  meca train --run-dir runs/meca_rg --resume --time-budget-min 60\n"
+            "  tensorboard --logdir runs/meca_rg/tensorboard   # scalars per update (--tensorboard DIR|none)"
         ),
     )
     t.add_argument("--config", default="deploy/train/meca_rg.yaml", help="training config YAML")
@@ -41,6 +42,12 @@ def register(sub: argparse._SubParsersAction, formatter_class: type) -> None:
         "--time-budget-min",
         type=float,
         help="stop after this many minutes (this invocation; --resume continues)",
+    )
+    t.add_argument(
+        "--tensorboard",
+        metavar="DIR",
+        help="write TensorBoard scalars (success, contact rate, return, losses, entropy, samples/s) per\n"
+        "update to DIR, step = global update (default: RUN_DIR/tensorboard; 'none': off)",
     )
     t.set_defaults(func=_train)
 

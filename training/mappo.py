@@ -298,20 +298,37 @@ class Trainer(PPOMixin, DaggerMixin):
                 w.writeheader()
             w.writerow({k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in row.items()})
 
-    def run(self, max_updates: int | None = None, progress=None, time_budget_s: float | None = None) -> None:
-        """Run (or continue) the curriculum. `max_updates` and `time_budget_s` stop early (tests, runs in parts)."""
+    def run(
+        self,
+        max_updates: int | None = None,
+        progress=None,
+        time_budget_s: float | None = None,
+        scalars=None,
+    ) -> None:
+        """Run (or continue) the curriculum. `max_updates` and `time_budget_s` stop early (tests, runs in parts).
+
+        `progress` (a training.progress.StageProgress) hears of stage starts, each update's row and stage ends;
+        `scalars` (a training.progress.ScalarLog) gets each row and is flushed at every checkpoint.
+        """
         c, s = self.cfg, self.state
         t_start = time.perf_counter()
         wall0 = s.wall_s
         last_ckpt = time.perf_counter()
         done_updates = 0
+        told_stage = -1  # the stage `progress` was last told had started
         while s.stage < len(c.stages):
             stage = c.stages[s.stage]
+            if progress is not None and told_stage != s.stage:
+                total, done = stage.dagger_iters + stage.updates, s.stage_dagger + s.stage_update
+                progress.stage_start(s.stage, total, done, label=f"v={stage.target_speed:.1f}")
+                told_stage = s.stage
             if self.env is None:
                 self.env = self._make_env(s.stage)
                 self.env_obs = self.env.reset()
             phase = "dagger" if s.stage_dagger < stage.dagger_iters else "ppo"
             if phase == "ppo" and s.stage_update >= stage.updates:
+                if progress is not None:
+                    progress.stage_end()
                 self._end_stage()
                 continue
             t0 = time.perf_counter()
@@ -369,17 +386,23 @@ class Trainer(PPOMixin, DaggerMixin):
                 if g >= stage.stop_success and phase == "ppo":
                     s.stage_update = stage.updates  # leave the stage early
             self._log(row)
+            if scalars is not None:
+                scalars.log(row)
             if progress is not None:
-                progress(row)
+                progress.advance(row, s.stage_dagger + s.stage_update)
             done_updates += 1
             if time.perf_counter() - last_ckpt > c.checkpoint_every_s:
                 self.save(self.run_dir / "checkpoint.pt")
+                if scalars is not None:  # the events up to the checkpoint are on disk with it
+                    scalars.flush()
                 last_ckpt = time.perf_counter()
             if max_updates is not None and done_updates >= max_updates:
                 break
             if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
                 break
         self.save(self.run_dir / "checkpoint.pt")
+        if scalars is not None:
+            scalars.flush()
         if s.stage >= len(c.stages):
             self.save_final(self.run_dir / "final.pt")
 

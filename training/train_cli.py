@@ -40,28 +40,24 @@ def run_train(args) -> int:
         trainer = Trainer(cfg, run_dir)
         (run_dir / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
 
-    def progress(row: dict) -> None:
-        g = row.get("greedy_success")
-        g_txt = (
-            f" greedy {100 * g:5.1f}% (contact {100 * row['greedy_collision']:4.1f}%)"
-            if g is not None
-            else ""
-        )
-        print(
-            f"[{row['phase']:6s} stage {row['stage']} v={row['target_speed']:.1f} upd {row['global_update']:5d}]"
-            f" success {100 * row.get('success_rate', 0):5.1f}%"
-            f" contact {100 * row.get('collision_rate', 0):5.1f}%{g_txt}"
-            f" reward {row.get('episode_reward', float('nan')):8.2f}"
-            f" {row['samples_per_s']:8.0f} samples/s  t {row['wall_s'] / 60:6.1f} min",
-            flush=True,
-        )
+    from training.progress import ScalarLog, StageProgress
 
+    tb_dir = _tensorboard_dir(args, run_dir)
+    # purge_step: TensorBoard drops what an earlier process logged from the update this one redoes onwards
+    scalars = ScalarLog(tb_dir, purge_step=trainer.state.global_update + 1) if tb_dir is not None else None
+    progress = StageProgress()
     t0 = time.time()
-    trainer.run(
-        max_updates=args.max_updates,
-        progress=progress,
-        time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None,
-    )
+    try:
+        trainer.run(
+            max_updates=args.max_updates,
+            progress=progress,
+            time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None,
+            scalars=scalars,
+        )
+    finally:  # an exception or Ctrl-C still ends the bars and writes the queued events
+        progress.close()
+        if scalars is not None:
+            scalars.close()
     plot_curve(run_dir / "log.csv", run_dir / "training_curve.png")
     s = trainer.state
     print(
@@ -69,6 +65,16 @@ def run_train(args) -> int:
         f"{s.agent_samples} agent-samples, {s.wall_s / 60:.1f} min in total; checkpoint {ckpt}"
     )
     return 0
+
+
+def _tensorboard_dir(args, run_dir: Path) -> Path | None:
+    """--tensorboard: RUN_DIR/tensorboard when not given, None for 'none'."""
+    value = getattr(args, "tensorboard", None)
+    if value is None:
+        return run_dir / "tensorboard"
+    if value.lower() == "none":
+        return None
+    return Path(value)
 
 
 def run_bench_train(args) -> int:
