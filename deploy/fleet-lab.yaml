@@ -1,6 +1,6 @@
 # Example fleet for a lab network: a zenoh router on the ground station, robots as clients.
-# Start the router first (zenohd -c deploy/zenoh/router-ground.json5, or any Python process that opens a
-# session with that file), then the ground processes, then the robots. For TLS with access control, point
+# Start the router (zenohd -c deploy/zenoh/router-ground.json5, or `meca router`) and the ground processes;
+# robots may start before them: their agents wait for the router, and reconnect when it comes back. For TLS with access control, point
 # the roles at the *-tls.json5 variants and give each robot its certificate (see those files).
 # Relative paths are relative to this file's folder.
 fileversion: 1

@@ -350,6 +350,20 @@ class Agent:
         self.stop.set()
         self.wake.set()
 
+    def _open_session(self) -> ZenohSession:
+        """The zenoh session. A robot's client config waits for the router (timeout_ms -1): meanwhile zenoh
+        holds this thread, so a Python signal handler could only run once it returns; SIGINT and SIGTERM
+        therefore keep their default action while it opens and end the process at once (nothing has been
+        sent yet, so there is nothing to stop cleanly)."""
+        if threading.current_thread() is not threading.main_thread():
+            return ZenohSession(self.zenoh_config, handle_signals=False)
+        previous = {sig: signal.signal(sig, signal.SIG_DFL) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            return ZenohSession(self.zenoh_config, handle_signals=False)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
     def _install_signals(self) -> None:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -366,9 +380,10 @@ class Agent:
     def run(self) -> int:
         """Fly until SIGINT / SIGTERM (or `stop` is set); returns the exit code, 0."""
         fleet, rid = self.fleet.fleet, self.robot.id
+        zs_open = self._open_session()
         self._install_signals()
         try:
-            with ZenohSession(self.zenoh_config, handle_signals=False) as zs:
+            with zs_open as zs:
                 session = zs.session
                 json_enc = zenoh.Encoding.APPLICATION_JSON
                 # express: send at once rather than batch; commands are the latency-critical output.
