@@ -20,6 +20,7 @@ from onboard import keys, protocol
 from onboard.config import load_mission
 from onboard.mocap_check import RESUME_AFTER_NS, CheckLimits, MocapCheck
 from onboard.protocol import MocapBody, MocapFrame
+from tests.conftest import wait_until
 from tests.messages import At, mocap_frame
 from tests.onboard import test_agent
 from tests.onboard.test_agent import FLEET, MISSION_FILE, Harness
@@ -131,9 +132,17 @@ def test_frames_dated_in_the_future_hold_the_agent_and_a_second_of_plausible_fra
         held_s = held_for(agent, stream, r"mocap frame dated \d+ ms in the future \(tolerance 500 ms\)")
     # the resume rule: a second of plausible frames, then the next tick (and transport, scheduling)
     assert RESUME_AFTER_NS / 1e9 - 0.05 <= held_s <= RESUME_AFTER_NS / 1e9 + 1.0, held_s
-    cmds = agent.commands.since(t_hold)
-    first_hold = next(i for i, c in enumerate(cmds) if c.mode == "hold")
-    resumed = next(i for i, c in enumerate(cmds) if i > first_hold and c.mode == "run")
+    found: list = []
+
+    def resumed_command() -> bool:  # the first run command after the hold may still be on its way here
+        cmds = agent.commands.since(t_hold)
+        holds = [i for i, c in enumerate(cmds) if c.mode == "hold"]
+        runs = [i for i, c in enumerate(cmds) if holds and i > holds[0] and c.mode == "run"]
+        found[:] = [cmds, holds[0], runs[0]] if runs else []
+        return bool(found)
+
+    assert wait_until(resumed_command, timeout_s=2.0)
+    cmds, first_hold, resumed = found
     assert all(c.mode == "hold" and c.velocity_mps == (0.0, 0.0) for c in cmds[first_hold:resumed])
     # one line names why: the transition, not one line per frame refused
     assert len([ln for ln in agent.log().splitlines() if "implausible mocap" in ln]) == 1, agent.log()
