@@ -240,6 +240,15 @@ def test_a_stopped_agent_process_is_stale_to_a_fresh_roster_within_one_second(hu
     # that starts listening then (as `meca mission status` does) must not call it alive.
     clock = RealClock()
     with _agent_process(hub, tmp_path) as (proc, watcher):
+        # READY is printed once the token is declared here; the router has it once a watcher hears it (a
+        # process stopped before its I/O thread sent the declaration would hold no token at the router)
+        first, first_watch = Roster(IDS, clock), None
+        try:
+            first_watch = FleetWatch(watcher.session, FLEET, first, clock)
+            assert wait_until(lambda: (first_watch.pump(), first.snapshot()["r2"].token)[1], timeout_s=5.0)
+        finally:
+            if first_watch is not None:
+                first_watch.close()
         os.kill(proc.pid, signal.SIGSTOP)
         roster = Roster(IDS, clock)
         watch = FleetWatch(watcher.session, FLEET, roster, clock)
