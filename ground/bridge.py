@@ -29,6 +29,8 @@ Per body, every frame:
 - **Lost**: a body missing from the source for up to `lost_after_frames` frames coasts on its prediction
   (still valid); after that it is published valid=False with its last estimate, and its track restarts when
   it is seen again. A body never seen is not in the frame at all.
+- **Yaw**: a body's heading [rad] is passed through from its last accepted sample (not filtered; a rejected
+  or missing sample keeps the previous one), None when the source gives none. Agents do not need it.
 
 Sources (registry SOURCES, picked with `meca ground --source`): `sim` (the sim plant's raw mocap over zenoh),
 `replay` (mocap from an MCAP flight log), `mock` (static bodies from the config, for dry runs) and
@@ -128,6 +130,7 @@ class _Track:
     px: float
     py: float
     t_ns: int
+    yaw: float | None = None  # heading of the last accepted sample [rad]
     vx: float = 0.0
     vy: float = 0.0
     samples: int = 1
@@ -203,7 +206,7 @@ class MocapBridge:
                         self.stats.unknown_bodies.add(b.name)
                 continue
             seen.add(b.name)
-            self._update(b.name, spec, b.position_m, raw.t_ns)
+            self._update(b.name, spec, b.position_m, raw.t_ns, b.yaw_rad)
         out = []
         for name, spec in self.specs.items():
             track = self._tracks.get(name)
@@ -215,18 +218,20 @@ class MocapBridge:
         self.stats.frames_out += 1
         return MocapFrame(raw.seq, raw.t_ns, (*out, *self.obstacles), source=self.source_id)
 
-    def _update(self, name: str, spec: BodySpec, z: tuple[float, float], t_ns: int) -> None:
+    def _update(
+        self, name: str, spec: BodySpec, z: tuple[float, float], t_ns: int, yaw: float | None = None
+    ) -> None:
         p = self.params
         track = self._tracks.get(name)
         if track is None or track.missing > p.lost_after_frames:
-            self._tracks[name] = _Track(z[0], z[1], t_ns)  # first sighting, or back after being lost
+            self._tracks[name] = _Track(z[0], z[1], t_ns, yaw)  # first sighting, or back after being lost
             return
         track.missing = 0
         dt = (t_ns - track.t_ns) * 1e-9
         pred_x, pred_y = track.px + track.vx * dt, track.py + track.vy * dt
         gate_m = p.gate_factor * spec.max_speed_mps * dt + p.gate_margin_m
         if math.hypot(z[0] - pred_x, z[1] - pred_y) > gate_m:
-            self._reject(name, spec, track, z, t_ns)
+            self._reject(name, spec, track, z, t_ns, yaw)
             return
         if track.samples == 1:
             # Two-point start: the velocity is the finite difference, the position the sample.
@@ -245,12 +250,15 @@ class MocapBridge:
         if speed > v_max:
             track.vx, track.vy = track.vx * v_max / speed, track.vy * v_max / speed
         track.t_ns = t_ns
+        track.yaw = yaw
         track.samples += 1
         track.rejected = 0
         track.candidate = None
         track.valid = True
 
-    def _reject(self, name: str, spec: BodySpec, track: _Track, z: tuple[float, float], t_ns: int) -> None:
+    def _reject(
+        self, name: str, spec: BodySpec, track: _Track, z: tuple[float, float], t_ns: int, yaw: float | None
+    ) -> None:
         p = self.params
         self._count(self.stats.gated, spec.id)
         track.valid = False
@@ -266,7 +274,7 @@ class MocapBridge:
         track.candidate = (z[0], z[1], t_ns)
         if track.rejected >= p.relock_frames:
             # The rejected samples agree with each other: the body is really there now.
-            self._tracks[name] = _Track(z[0], z[1], t_ns)
+            self._tracks[name] = _Track(z[0], z[1], t_ns, yaw)
             self._count(self.stats.relocked, spec.id)
 
     def _missing(self, name: str, spec: BodySpec, track: _Track) -> None:
@@ -300,7 +308,7 @@ class MocapBridge:
             pos = (track.px + track.vx * dt, track.py + track.vy * dt)
         else:
             pos = (track.px, track.py)
-        return MocapBody(spec.id, spec.kind, pos, (track.vx, track.vy), track.valid and not lost)
+        return MocapBody(spec.id, spec.kind, pos, (track.vx, track.vy), track.valid and not lost, track.yaw)
 
 
 # --- Sources ------------------------------------------------------------------------------------------------
@@ -486,7 +494,7 @@ def read_mocap_log(path: Path, id_to_body: Mapping[str, str] | None = None) -> l
                     elif name == MocapFrame.SCHEMA_NAME:
                         fr = protocol.decode_mocap_frame(message.data)
                         bodies = tuple(
-                            RawBody(id_to_body.get(b.id, b.id), b.position_m)
+                            RawBody(id_to_body.get(b.id, b.id), b.position_m, b.yaw_rad)
                             for b in fr.bodies
                             if b.valid and b.kind != "obstacle"
                         )
@@ -552,14 +560,29 @@ class ReplaySource:
         pass
 
 
+def yaw_from_quaternion(w: float, x: float, y: float, z: float) -> float | None:
+    """The heading [rad, in [-pi, pi]] of a rotation given as a quaternion (w, x, y, z): the yaw of its
+    z-y'-x'' Euler angles, i.e. the angle about world z of the body's x axis projected onto the ground plane.
+
+    The quaternion need not be unit length (both atan2 arguments scale with its squared norm). None when it
+    is not finite or is (close to) zero, as some systems report an untracked orientation.
+    """
+    n2 = w * w + x * x + y * y + z * z
+    if not math.isfinite(n2) or n2 < 1e-12:
+        return None
+    yaw = math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+    return max(-math.pi, min(math.pi, yaw))
+
+
 class MotionCaptureSource:
     """A real mocap system through libmotioncapture's Python bindings (`pip install motioncapture`).
 
     `motioncapture.connect(type, {"hostname": host, ...})`; a reader thread waits for each frame and queues
-    the rigid bodies' x, y [m] (z and orientation are dropped: the robots are planar). libmotioncapture gives
-    no capture time on every system, so t_ns is the receive time on the process clock (the system's own
-    latency, a few ms, is not subtracted). Bodies with a non-finite position (occluded on some systems) are
-    left out, so the bridge treats them as missing.
+    the rigid bodies' x, y [m] and yaw (`yaw_from_quaternion` of the body's `rotation`, a Quaternion with
+    w, x, y, z; z, roll and pitch are dropped: the robots are planar). libmotioncapture gives no capture time
+    on every system, so t_ns is the receive time on the process clock (the system's own latency, a few ms,
+    is not subtracted). Bodies with a non-finite position (occluded on some systems) are left out, so the
+    bridge treats them as missing; a non-finite orientation gives yaw None.
     """
 
     name = "motioncapture"
@@ -609,7 +632,9 @@ class MotionCaptureSource:
                 for name, rb in mc.rigidBodies.items():
                     x, y = float(rb.position[0]), float(rb.position[1])
                     if math.isfinite(x) and math.isfinite(y):
-                        bodies.append(RawBody(str(name), (x, y)))
+                        q = rb.rotation
+                        yaw = yaw_from_quaternion(float(q.w), float(q.x), float(q.y), float(q.z))
+                        bodies.append(RawBody(str(name), (x, y), yaw))
                 try:
                     self._queue.put_nowait(RawMocapFrame(seq, t_ns, tuple(bodies)))
                 except queue.Full:

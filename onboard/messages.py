@@ -17,8 +17,8 @@ JSON Schemas of the MCAP channels (`SCHEMAS`, generated) and the encoder. Checks
 strings, the plant control's cross-field rules.
 
 Every field is required on the wire: a sender that leaves out `valid` must not have its body read as valid, so
-no field has a default (the plant control's optional fields excepted, as its format always had them, and a
-mocap frame's `source`, which frames recorded before it lack).
+no field has a default (the plant control's optional fields excepted, as its format always had them, a
+mocap frame's `source` and a body's `yaw_rad`, which frames recorded before them lack).
 
 Messages built in code are checked when they are encoded: `encode` runs the decoder over its own output, so
 what leaves a process is exactly what a receiver accepts, and a bad value raises WireError at the sender with
@@ -162,6 +162,7 @@ _VelF = Annotated[float, msgspec.Meta(ge=-VELOCITY_LIMIT_MPS, le=VELOCITY_LIMIT_
 Position = Annotated[tuple[_PosF, _PosF], msgspec.Meta(description="position [m, world frame]")]
 Velocity = Annotated[tuple[_VelF, _VelF], msgspec.Meta(description="velocity [m/s, world frame]")]
 Duration = Annotated[float, msgspec.Meta(ge=0.0, le=DURATION_LIMIT)]
+Yaw = Annotated[float, msgspec.Meta(ge=-math.pi, le=math.pi, description="heading about world z [rad]")]
 _MISSION_ID = "[A-Za-z0-9][A-Za-z0-9_.:-]{0,127}"
 MissionId = Annotated[str, msgspec.Meta(pattern=f"^{_MISSION_ID}\\Z")]
 Sha256 = Annotated[str, msgspec.Meta(pattern="^(?:[0-9a-f]{64})?\\Z")]
@@ -200,15 +201,18 @@ class _OtherVersion(msgspec.Struct, tag_field="v", tag=0):
     first and require it, so a missing or foreign version is reported as such before any other field."""
 
 
-class MocapBody(msgspec.Struct, **_NESTED):
+class MocapBody(msgspec.Struct, omit_defaults=True, **_NESTED):
     """One tracked body. velocity_mps is null when the source has none; valid is false when the tracker lost
-    the body this frame (its last pose is repeated)."""
+    the body this frame (its last pose is repeated). yaw_rad: heading about world z [rad], None (left out on
+    the wire) when the source gives none and in frames recorded before bodies carried it; nothing may
+    require it."""
 
     id: BodyId
     kind: Literal[BODY_KINDS]  # type: ignore[valid-type]
     position_m: Position
     velocity_mps: Velocity | None
     valid: bool
+    yaw_rad: Yaw | None = None
 
 
 class MocapFrame(msgspec.Struct, omit_defaults=True, **_MESSAGE):
@@ -330,16 +334,18 @@ class SignedMission(msgspec.Struct, **_MESSAGE):
             raise WireError("version", f"payload: protocol version 0, expected {PROTOCOL_VERSION}")
 
 
-class RawBody(msgspec.Struct, **_NESTED):
+class RawBody(msgspec.Struct, omit_defaults=True, **_NESTED):
     """One rigid body as a mocap system reports it: its name in that system (printable, any script, no
-    surrounding spaces) and its position."""
+    surrounding spaces), its position and its heading about world z [rad] (None, left out on the wire,
+    when the system gives none)."""
 
     name: Annotated[str, msgspec.Meta(min_length=1, max_length=BODY_NAME_MAX_LEN)]
     position_m: Position
+    yaw_rad: Yaw | None = None
 
 
 class RawMocapFrame(msgspec.Struct, **_MESSAGE):
-    """What a mocap system (or the sim plant) emits before the ground bridge: positions only, by body name.
+    """What a mocap system (or the sim plant) emits before the ground bridge: poses by body name.
 
     t_ns [ns] is the capture time; a body the system did not see this frame is absent; seq counts the
     system's frames (a gap is a dropped frame)."""

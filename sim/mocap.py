@@ -1,11 +1,11 @@
 """The simulated motion capture system: `MocapEmulator` turns the plant's true positions into the raw frames a
-real system would publish. One `RawMocapFrame` (positions only, by rigid-body name, as a real system sends)
-per capture, with Gaussian noise per axis (sigma `noise_mm`), independent frame dropout (`dropout_pct` percent
-of frames, their seq numbers skipped, as a lost frame looks downstream), a publication delay (`latency_ms`,
-frames keep their capture t_ns and their order), and fault windows: one body occluded (absent from the frames)
-for an interval, dropout bursts, extra latency and a noise change. It needs no pymunk and no zenoh:
-`sim.plant_node` feeds it the plant's state and publishes what it queues; tests and the plant bench call it
-in-process.
+real system would publish. One `RawMocapFrame` (poses by rigid-body name, as a real system sends: positions
+and, when given, headings) per capture, with Gaussian position noise per axis (sigma `noise_mm`; headings
+are exact), independent frame dropout (`dropout_pct` percent of frames, their seq numbers skipped, as a lost
+frame looks downstream), a publication delay (`latency_ms`, frames keep their capture t_ns and their order),
+and fault windows: one body occluded (absent from the frames) for an interval, dropout bursts, extra latency
+and a noise change. It needs no pymunk and no zenoh: `sim.plant_node` feeds it the plant's state and
+publishes what it queues; tests and the plant bench call it in-process.
 """
 
 from __future__ import annotations
@@ -118,9 +118,12 @@ class MocapEmulator:
 
     # --- Frames ---
 
-    def capture(self, t_ns: int, positions_m: np.ndarray) -> RawMocapFrame | None:
-        """One capture at clock time t_ns of the true positions (M, 2) [m]; queues its frame for publication
-        after the latency and returns it, or returns None when the frame is dropped."""
+    def capture(
+        self, t_ns: int, positions_m: np.ndarray, yaw_rad: np.ndarray | None = None
+    ) -> RawMocapFrame | None:
+        """One capture at clock time t_ns of the true positions (M, 2) [m] and, optionally, headings (M,)
+        [rad, in [-pi, pi]; published without noise]; queues its frame for publication after the latency and
+        returns it, or returns None when the frame is dropped. Without headings the bodies' yaw is None."""
         t_ns = int(t_ns)
         self._expire(t_ns)
         seq = self.seq
@@ -137,7 +140,10 @@ class MocapEmulator:
         hidden = {i for i, a, b in self._occlusions if a <= t_ns < b}
         self.occluded_samples += len(hidden)
         xy = pos.tolist()
-        bodies = tuple(RawBody(name, tuple(xy[i])) for i, name in enumerate(self.names) if i not in hidden)
+        yaw = [None] * len(self.names) if yaw_rad is None else np.asarray(yaw_rad, dtype=np.float64).tolist()
+        bodies = tuple(
+            RawBody(name, tuple(xy[i]), yaw[i]) for i, name in enumerate(self.names) if i not in hidden
+        )
         frame = RawMocapFrame(seq, t_ns, bodies)
         due = max(t_ns + round(self.latency_ms(t_ns) * 1e6), self._last_due_ns)  # keep the order
         self._last_due_ns = due

@@ -33,13 +33,15 @@ World (SI units, world frame, z up; pymunk Space without gravity, no built-in da
 - Contacts are inelastic and frictionless (elasticity 0, friction 0); pymunk's collision slop is set to
   0.1 mm (its default, 0.1, is meant for pixels). Physics substeps at `substep_hz` = 400 Hz (>= 200 Hz).
 
-Outputs: positions and velocities; contact events (a pymunk `begin` callback per pair of kinds: one event per
-new touch of two shapes, counted per kind and per pair); minimum surface gaps [m] (centre distance minus both
-radii, negative when overlapping) between robots, robot-obstacle, robot-target and robot-wall, now and since
-the last reset, checked after every `advance_to`.
+Outputs: positions and velocities; headings (`headings`: each body's pymunk angle, wrapped to [-pi, pi];
+the plant has no angular command and the rotation is locked, so they stay 0, and the raw mocap frames carry
+them as a real system's rigid-body yaw); contact events (a pymunk `begin` callback per pair of kinds: one
+event per new touch of two shapes, counted per kind and per pair); minimum surface gaps [m] (centre distance
+minus both radii, negative when overlapping) between robots, robot-obstacle, robot-target and robot-wall, now
+and since the last reset, checked after every `advance_to`.
 
-Mocap (`sim.mocap.MocapEmulator`): raw frames of the positions per capture, with noise, dropout, a publication
-delay and fault windows (occlusion, dropout bursts, extra latency, a noise change).
+Mocap (`sim.mocap.MocapEmulator`): raw frames of the positions and headings per capture, with noise, dropout,
+a publication delay and fault windows (occlusion, dropout bursts, extra latency, a noise change).
 
 Fault control message (`PlantControl`, JSON on `onboard.keys.plant_control(fleet)`; decoded strictly by
 `decode_control`, which raises only `onboard.protocol.WireError`):
@@ -267,6 +269,7 @@ class Plant:
         start = self._start_positions(np.random.default_rng(seed), positions or {})
         for body, p in zip(self._bodies, start, strict=True):
             body.position = (float(p[0]), float(p[1]))
+            body.angle = 0.0
             body.velocity = (0.0, 0.0)
             body.force = (0.0, 0.0)
         self._cmd_v[:] = 0.0
@@ -333,6 +336,11 @@ class Plant:
             rec[:, self._pos_col : self._pos_col + 2].copy(),
             rec[:, self._vel_col : self._vel_col + 2].copy(),
         )
+
+    def headings(self) -> np.ndarray:
+        """(N + K,) heading [rad, in [-pi, pi]] of the robots then the targets: each pymunk body's angle."""
+        a = np.array([b.angle for b in self._bodies], dtype=np.float64)
+        return np.arctan2(np.sin(a), np.cos(a))
 
     def position(self, body_id: str) -> tuple[float, float]:
         """Centre [m] of one robot or target, by id or mocap body name."""

@@ -9,7 +9,8 @@ plant time advances with clock time, so at scale 2 the world runs twice as fast 
     in   meca/<fleet>/ground/mission_state   MissionState: with --targets mission (default) the targets flee
                                              only while the mission is RUNNING (an episode starts at rest)
     in   meca/<fleet>/plant/control          PlantControl faults and resets (sim.plant module doc)
-    out  meca/<fleet>/plant/mocap_raw        RawMocapFrame at the mission's mocap rate, t_ns = capture time
+    out  meca/<fleet>/plant/mocap_raw        RawMocapFrame at the mission's mocap rate, t_ns = capture time,
+                                             positions and headings (Plant.headings)
     out  meca/<fleet>/plant/truth            ground truth JSON (sim.plant.Plant.truth) at --truth-rate-hz
     out  meca/<fleet>/alive/plant/<node-id>  liveliness token, declared once the subscriptions are in place
 
@@ -368,7 +369,7 @@ class PlantNode:
                     next_capture += behind * period
                 plant.advance_to(self._plant_time_s(next_capture))
                 pos, _ = plant.state()
-                mocap.capture(next_capture, pos)
+                mocap.capture(next_capture, pos, plant.headings())
                 next_capture += period
             for payload in mocap.pop_due(now):
                 raw_pub.put(payload)

@@ -5,6 +5,7 @@ libmotioncapture's mock system when its bindings are installed)."""
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ from ground.bridge import (
     make_source,
     obstacle_bodies,
     run_bridge,
+    yaw_from_quaternion,
 )
 from onboard import keys, protocol
 from onboard.clock import RealClock, ScaledClock
@@ -208,6 +210,90 @@ def test_samples_a_microsecond_apart_cannot_make_an_absurd_velocity():
     protocol.encode(b.process(raw(4, ("rb", (0.03, 0.0)), dt_ns=1_000)))  # still a valid frame
 
 
+# --- Yaw -----------------------------------------------------------------------------------------------------
+
+
+def about_z(deg: float) -> tuple[float, float, float, float]:
+    """The quaternion (w, x, y, z) of a rotation by deg degrees about z."""
+    h = math.radians(deg) / 2.0
+    return (math.cos(h), 0.0, 0.0, math.sin(h))
+
+
+def angle_between(a: float, b: float) -> float:
+    return abs(math.remainder(a - b, 2.0 * math.pi))
+
+
+@pytest.mark.parametrize("deg", [0, 1, 30, 90, 135, 179.999, -0.5, -45, -90, -150, -179.999, 270, -270])
+def test_the_yaw_of_a_rotation_about_z_is_its_angle_in_minus_pi_to_pi(deg):
+    yaw = yaw_from_quaternion(*about_z(deg))
+    assert -math.pi <= yaw <= math.pi
+    assert angle_between(yaw, math.radians(deg)) < 1e-12
+    assert yaw == pytest.approx(math.remainder(math.radians(deg), 2.0 * math.pi), abs=1e-12)  # 270 -> -90
+    w, x, y, z = about_z(deg)
+    assert yaw_from_quaternion(-w, -x, -y, -z) == pytest.approx(yaw, abs=1e-12)  # q and -q: one rotation
+    assert yaw_from_quaternion(3 * w, 3 * x, 3 * y, 3 * z) == pytest.approx(yaw, abs=1e-12)  # not unit length
+
+
+@pytest.mark.parametrize("deg", [180, -180, 540])
+def test_a_half_turn_wraps_to_plus_or_minus_pi(deg):
+    yaw = yaw_from_quaternion(*about_z(deg))
+    assert -math.pi <= yaw <= math.pi and abs(yaw) == pytest.approx(math.pi, abs=1e-12)
+    assert yaw_from_quaternion(0.0, 0.0, 0.0, 1.0) == math.pi  # exactly pi
+    assert yaw_from_quaternion(0.0, 0.0, 0.0, -1.0) == math.pi  # the same rotation
+    assert yaw_from_quaternion(-1e-17, 0.0, 0.0, 1.0) == pytest.approx(-math.pi)  # just past: -pi side
+
+
+def test_the_yaw_ignores_roll_and_pitch_and_matches_the_rotation_matrix():
+    rng = np.random.default_rng(3)
+    for q in rng.normal(size=(500, 4)):
+        w, x, y, z = q / np.linalg.norm(q)
+        # Heading of the body's x axis: atan2(R[1, 0], R[0, 0]) of the rotation matrix.
+        r10, r00 = 2 * (x * y + w * z), 1 - 2 * (y * y + z * z)
+        assert yaw_from_quaternion(*map(float, q)) == pytest.approx(math.atan2(r10, r00), abs=1e-9)
+    # 60 degrees about z after a 10 degree roll about x and a 5 degree pitch about y: yaw 60 degrees.
+    roll, pitch, yaw = math.radians(10), math.radians(5), math.radians(60)
+    cr, sr, cp, sp, cy, sy = (f(a / 2) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
+    q = (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+    assert yaw_from_quaternion(*q) == pytest.approx(yaw, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "q", [(0.0, 0.0, 0.0, 0.0), (math.nan, 0.0, 0.0, 1.0), (1.0, math.inf, 0.0, 0.0), (1e-9, 0.0, 0.0, 0.0)]
+)
+def test_an_unusable_quaternion_gives_no_yaw(q):
+    assert yaw_from_quaternion(*q) is None
+
+
+def test_the_bridge_passes_the_yaw_of_the_last_accepted_sample():
+    b = one_body_bridge(lost_after_frames=2)
+    frames = [b.process(RawMocapFrame(0, T0, (RawBody("rb", (0.0, 0.0), 0.5),)))]
+    frames.append(b.process(RawMocapFrame(1, T0 + DT_NS, (RawBody("rb", (0.001, 0.0), 0.6),))))
+    frames.append(b.process(RawMocapFrame(2, T0 + 2 * DT_NS, (RawBody("rb", (0.9, 0.0), -3.0),))))  # gated
+    frames.append(b.process(RawMocapFrame(3, T0 + 3 * DT_NS, ())))  # missing: coasts
+    frames.append(b.process(RawMocapFrame(4, T0 + 4 * DT_NS, (RawBody("rb", (0.004, 0.0)),))))  # no yaw
+    got = [(f.find("r1").valid, f.find("r1").yaw_rad) for f in frames]
+    assert got == [(True, 0.5), (True, 0.6), (False, 0.6), (False, 0.6), (True, None)]
+    payload = protocol.encode(frames[1])
+    assert protocol.decode_mocap_frame(payload).find("r1").yaw_rad == 0.6
+    assert b"yaw_rad" not in protocol.encode(frames[-1])  # none from the source: as frames were before
+
+
+def test_a_replayed_bridge_log_keeps_the_yaw(tmp_path):
+    path = tmp_path / "flight.mcap"
+    frames = [
+        MocapFrame(i, T0 + i * DT_NS, (MocapBody("r1", "robot", (0.01 * i, 0.0), (1.0, 0.0), True, -1.25),))
+        for i in range(5)
+    ]
+    write_mcap(path, MocapFrame.SCHEMA_NAME, [(f.t_ns, protocol.encode(f)) for f in frames])
+    got = bridge.read_mocap_log(path, {"r1": "meca_r1"})
+    assert [b.yaw_rad for f in got for b in f.bodies] == [-1.25] * 5
+
+
 def test_bridge_parameters_out_of_range_are_config_errors():
     with pytest.raises(ConfigError):
         BridgeParams(velocity_tau_s=0.0)
@@ -289,7 +375,9 @@ def test_every_source_yields_increasing_raw_frames_of_the_configured_bodies(
         if not _motioncapture_available():
             pytest.skip("libmotioncapture's Python bindings are not installed (pip install motioncapture)")
         opts["mocap_type"] = "mock"
-        opts["mocap_args"] = {"rigid_bodies": "meca_r1(0.1,0.2,0,1,0,0,0);target-1(0.5,0.5,0,1,0,0,0)"}
+        opts["mocap_args"] = {
+            "rigid_bodies": "meca_r1(0.1,0.2,0,0.7071,0,0,0.7071);target-1(0.5,0.5,0,1,0,0,0)"
+        }
         opts["mocap_args"]["frequency"] = "100"
     source = make_source(name, SourceOptions(**opts))
     assert source.name == name
@@ -317,6 +405,9 @@ def test_every_source_yields_increasing_raw_frames_of_the_configured_bodies(
     assert 50 <= rate_hz <= 200, rate_hz  # every source here runs at 100 Hz
     if name == "sim":
         assert source.malformed > 0
+    if name == "motioncapture":  # the mock's orientations: 90 degrees about z, and the identity
+        yaw = {b.name: b.yaw_rad for b in frames[-1].bodies}
+        assert yaw["meca_r1"] == pytest.approx(math.pi / 2, abs=1e-6) and yaw["target-1"] == 0.0
 
 
 def test_unknown_source_names_the_choices(configs):
@@ -331,6 +422,55 @@ def test_missing_motioncapture_bindings_say_how_to_install_them(configs, monkeyp
     source = make_source("motioncapture", SourceOptions(fleet, mission, RealClock(), mocap_type="vicon"))
     with pytest.raises(MotionCaptureMissing, match="pip install motioncapture"):
         source.open()
+
+
+# libmotioncapture's mock system: bodies "name(x,y,z,qw,qx,qy,qz)" at a fixed position and orientation. The
+# quaternion's order there is (w, x, y, z), as the bindings' Quaternion reads back: rb1 is 90 degrees about z,
+# rb2 -150 degrees about z, rb3 is 180 degrees about x (yaw 0), rb4 has a zero quaternion (no yaw).
+MOCK_BODIES = (
+    "rb1(1.0,2.0,0.0,0.7071,0,0,0.7071);rb2(-0.5,0.25,0.1,0.258819,0,0,-0.965926);"
+    "rb3(0.0,-1.0,0.0,0,1,0,0);rb4(0.5,0.5,0.0,0,0,0,0)"
+)
+
+
+def test_libmotioncapture_mock_bodies_reach_the_bridge_frames_with_their_yaw():
+    if not _motioncapture_available():
+        pytest.skip("libmotioncapture's Python bindings are not installed (pip install motioncapture)")
+    import motioncapture
+
+    mc = motioncapture.connect("mock", {"rigid_bodies": "rb(0,0,0,0.1,0.2,0.3,0.4)", "frequency": "100"})
+    mc.waitForNextFrame()
+    q = mc.rigidBodies["rb"].rotation
+    assert (q.w, q.x, q.y, q.z) == pytest.approx((0.1, 0.2, 0.3, 0.4))  # the order this test relies on
+
+    source = bridge.MotionCaptureSource(
+        "mock", {"rigid_bodies": MOCK_BODIES, "frequency": "100"}, RealClock()
+    )
+    specs = {f"rb{i}": BodySpec(f"r{i}", "robot", 1.0) for i in range(1, 5)}
+    b = MocapBridge(specs, source_id="bridge:test:1")
+    source.open()
+    raws, frames = [], []
+    try:
+        deadline = time.monotonic() + 10.0
+        while len(frames) < 20 and time.monotonic() < deadline:
+            r = source.next_frame(0.05)
+            if r is not None:
+                raws.append(r)
+                frames.append(protocol.decode_mocap_frame(protocol.encode(b.process(r))))
+    finally:
+        source.close()
+    assert len(frames) == 20 and source.error is None
+    yaw = {x.name: x.yaw_rad for x in raws[-1].bodies}
+    assert yaw["rb1"] == pytest.approx(math.pi / 2, abs=1e-6)
+    assert yaw["rb2"] == pytest.approx(math.radians(-150), abs=1e-5)
+    assert yaw["rb3"] == 0.0 and yaw["rb4"] is None
+    for f in frames:
+        assert f.find("r1").position_m == pytest.approx((1.0, 2.0)) and f.find("r1").valid
+        assert f.find("r1").yaw_rad == pytest.approx(math.pi / 2, abs=1e-6)
+        assert f.find("r2").yaw_rad == pytest.approx(math.radians(-150), abs=1e-5)
+        assert f.find("r3").yaw_rad == 0.0 and f.find("r4").yaw_rad is None
+    t = [f.t_ns for f in frames]
+    assert 50 <= (len(t) - 1) * 1e9 / (t[-1] - t[0]) <= 200  # the mock's 100 Hz
 
 
 def test_replay_of_a_bridge_log_renames_ids_back_to_body_names_and_restamps(configs, tmp_path):

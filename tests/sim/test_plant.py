@@ -259,6 +259,72 @@ def test_robot_robot_contact_is_counted_once_per_touch_with_the_separation():
     assert plant.min_separation_m["robot_robot"] == pytest.approx(0.5)
 
 
+# --- Headings -------------------------------------------------------------------------------------------------
+
+
+def test_headings_stay_zero_without_an_angular_command_through_glancing_contacts_and_fleeing():
+    sc = Scene(
+        robots=(RobotSpec("r1", "r1"), RobotSpec("r2", "r2")),
+        targets=(TargetSpec("t1", "t1"),),
+        obstacles=(ObstacleSpec("o1", (0.5, 0.6), 0.08),),
+        target_max_speed_mps=0.4,
+    )
+    plant = Plant(sc, positions={"r1": (-0.3, 0.0), "r2": (0.3, 0.04), "t1": (0.3, 0.5)})
+    assert plant.headings().shape == (3,) and (plant.headings() == 0.0).all()
+    t_start = plant.position("t1")
+    while plant.time_s < 2.0:  # r1 hits the idle r2 off-centre and pushes it on; the target flees
+        plant.set_command("r1", (0.4, 0.0))
+        plant.advance_to(plant.time_s + 0.1)
+    assert plant.contact_counts["robot_robot"] >= 1 and plant.position("t1") != t_start
+    assert (plant.headings() == 0.0).all()  # rotation locked: an omni base translates without turning
+
+
+def test_headings_are_the_body_angles_wrapped_to_plus_minus_pi_and_reset_to_zero():
+    plant = one_robot()
+    for angle, want in [
+        (0.5, 0.5),
+        (3 * math.pi / 2, -math.pi / 2),
+        (-7.0, -7.0 + 2 * math.pi),
+        (math.pi, math.pi),
+    ]:
+        plant._bodies[0].angle = angle  # as a plant with an angular command would turn it
+        got = float(plant.headings()[0])
+        assert -math.pi <= got <= math.pi and got == pytest.approx(want, abs=1e-12)
+    plant.reset(seed=1, positions={"r1": (0.0, 0.0)})
+    assert plant.headings()[0] == 0.0
+
+
+def test_the_plants_raw_mocap_frames_carry_its_headings():
+    plant = one_robot()
+    emu = MocapEmulator(plant.body_names, MocapParams(noise_mm=1.0), seed=4)
+    pos, _ = plant.state()
+    emu.capture(0, pos, plant.headings())
+    frame = protocol.decode_raw_mocap_frame(emu.pop_due(0)[0])
+    assert [(b.name, b.yaw_rad) for b in frame.bodies] == [("r1", 0.0)]
+    plant._bodies[0].angle = 1.25
+    emu.capture(PERIOD, pos, plant.headings())
+    assert (
+        protocol.decode_raw_mocap_frame(emu.pop_due(PERIOD)[0]).bodies[0].yaw_rad == 1.25
+    )  # exact: no noise
+
+
+def test_mocap_without_headings_publishes_no_yaw_and_the_same_noise():
+    yaw = np.array([0.1, -0.2, math.pi])
+    with_yaw, without = (
+        MocapEmulator(NAMES, MocapParams(noise_mm=2.0), seed=9),
+        MocapEmulator(NAMES, MocapParams(noise_mm=2.0), seed=9),
+    )
+    for k in range(5):
+        a, b = with_yaw.capture(k * PERIOD, TRUE, yaw), without.capture(k * PERIOD, TRUE)
+        assert [x.position_m for x in a.bodies] == [x.position_m for x in b.bodies]  # same draws
+        assert [x.yaw_rad for x in a.bodies] == [0.1, -0.2, math.pi]
+        assert all(x.yaw_rad is None for x in b.bodies)
+    assert all(b"yaw_rad" not in p for p in without.pop_due(10 * PERIOD))  # the bytes frames had before
+    emu = MocapEmulator(NAMES, MocapParams(), seed=0)
+    emu.occlude("r2", 0, PERIOD)
+    assert [(x.name, x.yaw_rad) for x in emu.capture(0, TRUE, yaw).bodies] == [("r1", 0.1), ("t1", math.pi)]
+
+
 # --- Spawning and determinism ---------------------------------------------------------------------------------
 
 

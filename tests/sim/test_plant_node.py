@@ -158,6 +158,8 @@ def test_a_command_moves_its_robot_in_the_raw_mocap_and_others_stay(plant):
     assert all(f.t_ns - first.t_ns == (f.seq - first.seq) * 10_000_000 for f in plant.frames)
     assert [f.seq for f in plant.frames] == sorted(f.seq for f in plant.frames)
     assert {b.name for b in plant.frames[-1].bodies} == {"r1", "r2", "r3", "r4", "r5", "r6", "t1", "t2"}
+    # and every body's heading: the plant has no angular command, so it stays 0 while r1 drives
+    assert all(b.yaw_rad == 0.0 for f in plant.frames for b in f.bodies)
 
 
 def test_forged_replayed_and_another_robots_commands_leave_an_idle_robot_within_1_cm(plant):
