@@ -59,6 +59,7 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
             "  meca ground --fleet deploy/fleet.yaml --mission deploy/mission.yaml --record runs/flights\n"
             "  meca ground --source mock --no-view --start --once\n"
             "  meca ground --source replay --replay flight.mcap\n"
+            "  meca ground --source mock --foxglove   # then open ws://127.0.0.1:8765 in Foxglove\n"
             "  meca ground --source motioncapture --mocap-type vicon --mocap-host 192.168.1.10"
         ),
         formatter_class=formatter_class,
@@ -109,6 +110,21 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
         help=TIME_SCALE_PROCESS_HELP,
     )
     ground.add_argument("--epoch-ns", type=int, metavar="NS", help="shared epoch of a scaled clock [ns]")
+    ground.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=8765,  # ground.foxglove_live.DEFAULT_PORT (this module imports only the standard library)
+        type=int,
+        metavar="PORT",
+        help="serve a live view to Foxglove on ws://HOST:PORT (PORT default 8765): the scene and log as a "
+        "recording has them, a fleet table and per-robot plot channels (deploy/foxglove/layout.json)",
+    )
+    ground.add_argument(
+        "--foxglove-host",
+        default="127.0.0.1",
+        metavar="HOST",
+        help="address the --foxglove server binds (default: %(default)s; 0.0.0.0 for every interface)",
+    )
     _add_zenoh_arg(ground)
     ground.set_defaults(func=_ground)
 
@@ -219,6 +235,8 @@ def _ground(args: argparse.Namespace) -> int:
         mocap_host=args.mocap_host,
         mocap_args=dict(args.mocap_opt),
         mission=MissionParams(ready_timeout_s=args.ready_timeout),
+        foxglove_port=args.foxglove,
+        foxglove_host=args.foxglove_host,
     )
     clock = clock_from_env(args.time_scale, args.epoch_ns)
     meta = None
@@ -227,6 +245,8 @@ def _ground(args: argparse.Namespace) -> int:
 
         recorder_class()  # a clear error before anything starts when the recorder is missing
         meta = recording_metadata(fleet, mission, source, clock)  # before zenoh opens: it may run git
+    if args.foxglove is not None:
+        from ground import foxglove_live  # noqa: F401 - a clear error before anything starts without foxglove-sdk
     with _open(args, fleet.zenoh.ground) as zs:
         return GroundStation(fleet, mission, key, zs, clock, options, record_metadata=meta).run()
 

@@ -8,6 +8,8 @@
                     MissionState on keys.mission_state), the view (rich live table at 2 Hz, or one line
                     per change with --no-view), the recorder's annotation and events
     recorder        optional (--record DIR): ground.recorder.FlightRecorder on meca/<fleet>/**
+    foxglove        optional (--foxglove [PORT]): ground.foxglove_live.LiveView, a WebSocket server with the
+                    recorder's scene and log channels and per-robot plot channels, fed from its own thread
 
 It declares the liveliness token keys.alive(fleet, "ground", "station"). SIGINT / SIGTERM end it cleanly: the
 bridge stops, the recorder finishes its file, the session closes. With --start it arms a mission at once;
@@ -107,6 +109,8 @@ class StationOptions:
     mocap_host: str | None = None
     mocap_args: Mapping[str, str] = field(default_factory=dict)
     mission: MissionParams = field(default_factory=MissionParams)
+    foxglove_port: int | None = None  # the Foxglove live view's WebSocket port (0: any free one); None: off
+    foxglove_host: str = "127.0.0.1"
 
 
 def recording_metadata(fleet: FleetConfig, mission: MissionConfig, source: str, clock: Clock) -> dict:
@@ -129,6 +133,30 @@ def _open_recorder(session: zenoh.Session, fleet: str, path: Path, metadata: dic
     recorder = recorder_class()(session, fleet, path, metadata, clock=clock)
     recorder.start()
     return recorder
+
+
+def _open_foxglove(station: GroundStation, opts: StationOptions) -> Any:
+    from ground.foxglove_live import LiveView  # without the ground extra: onboard.cli names it
+    from ground.recorder import body_radii
+
+    live = LiveView(
+        station.fleet.fleet,
+        station.robot_ids,
+        station.clock,
+        host=opts.foxglove_host,
+        port=opts.foxglove_port,
+        radii_m=body_radii(station.fleet, station.mission_cfg),
+    )
+    try:
+        live.start()
+    except RuntimeError as exc:  # the port is taken, or the host is not an address of this machine
+        raise ConfigError(
+            f"--foxglove: cannot listen on {opts.foxglove_host}:{opts.foxglove_port}: {exc}"
+        ) from None
+    print(
+        f"foxglove: ws://{opts.foxglove_host}:{live.port} (open it in Foxglove)", file=station.out, flush=True
+    )
+    return live
 
 
 class GroundStation:
@@ -162,6 +190,7 @@ class GroundStation:
         self._events: deque[str] = deque(maxlen=4)
         self.recorder: Any = None
         self.recording_path: Path | None = None
+        self.foxglove: Any = None  # ground.foxglove_live.LiveView while running with foxglove_port
         self.mission_state: MissionState | None = None
         self.auth_rejected = 0
         self._state_pub: Any = None
@@ -185,6 +214,8 @@ class GroundStation:
         self._events.append(f"{t_s:7.2f} s {level} {message}")
         if self.recorder is not None:
             self.recorder.log_event(level, message)
+        if self.foxglove is not None:
+            self.foxglove.log_event(level, message)
         if not transition and not self.options.view:
             print(f"[{t_s:8.2f} s] {level} {message}", file=self.out, flush=True)
 
@@ -220,6 +251,9 @@ class GroundStation:
                     meta = recording_metadata(self.fleet, self.mission_cfg, opts.source, self.clock)
                 self.recorder = _open_recorder(session, fleet, self.recording_path, meta, self.clock)
                 stack.callback(self.recorder.close)
+            if opts.foxglove_port is not None:
+                self.foxglove = _open_foxglove(self, opts)
+                stack.callback(self.foxglove.close)
             token = session.liveliness().declare_token(keys.alive(fleet, GROUND_ROLE, STATION_ID))
             stack.callback(token.undeclare)
             mocap_pub = session.declare_publisher(
@@ -253,9 +287,17 @@ class GroundStation:
             source.open()
             stack.callback(source.close)
             bridge_stop = threading.Event()
+            on_frame = control.on_frame
+            if self.foxglove is not None:
+                live = self.foxglove
+
+                def on_frame(frame, _control=control.on_frame, _live=live.offer_frame) -> None:
+                    _control(frame)
+                    _live(frame)
+
             bridge_thread = threading.Thread(
                 target=run_bridge,
-                args=(source, self.bridge, mocap_pub.put, bridge_stop, control.on_frame),
+                args=(source, self.bridge, mocap_pub.put, bridge_stop, on_frame),
                 name="mocap-bridge",
                 daemon=True,
             )
@@ -280,9 +322,13 @@ class GroundStation:
             snap = self.roster.snapshot(now)
             for rid, h in snap.items():
                 if health.get(rid) != h.health:
-                    if rid in health and self.recorder is not None:
+                    if rid in health:
                         level = "info" if h.health == "alive" else "warning"
-                        self.recorder.log_event(level, f"robot {rid} {h.health} {h.reason}".rstrip())
+                        line = f"robot {rid} {h.health} {h.reason}".rstrip()
+                        if self.recorder is not None:
+                            self.recorder.log_event(level, line)
+                        if self.foxglove is not None:
+                            self.foxglove.log_event(level, line)
                     health[rid] = h.health
             control.tick(health, self.bridge.rate_hz)
             if self.recorder is not None:
@@ -290,6 +336,10 @@ class GroundStation:
                 if (tuple(sorted(groups.items())), self.mission_cfg.rho_m) != annotation:
                     annotation = (tuple(sorted(groups.items())), self.mission_cfg.rho_m)
                     self.recorder.set_annotation(groups or None, self.mission_cfg.rho_m)
+            if self.foxglove is not None:  # references only: its own thread builds and sends the messages
+                self.foxglove.update(
+                    snap, control.judgement.groups, self.mission_cfg.rho_m, control.state, self.bridge.rate_hz
+                )
             if now >= next_view_ns:  # the live view at REFRESH_HZ; the change printer looks at 20 Hz
                 next_view_ns = now + round(1e9 / (REFRESH_HZ if self.options.view else 20.0))
                 view.update(self.view(control, snap))

@@ -31,6 +31,8 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "lz4": "ground",
     "matplotlib": "ground",
     "rich": "ground",
+    "motioncapture": "mocap",
+    "foxglove": "ground",
     "torch": "train",
     "onnx": "train",
     "tensorboard": "train",
@@ -41,6 +43,7 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "xdist": "dev",
     "hypothesis": "dev",
     "jsonschema": "dev",
+    "websockets": "dev",
 }
 
 

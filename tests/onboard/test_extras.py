@@ -228,6 +228,7 @@ def test_every_requirement_of_an_extra_is_mapped_to_it():
         "pyyaml": "yaml",
         "pytest-timeout": "pytest_timeout",
         "pytest-xdist": "xdist",
+        "foxglove-sdk": "foxglove",
     }
     tools = {"ruff"}  # run as a program, never imported
     for extra, requirements in extras.items():

@@ -1,0 +1,304 @@
+"""A live Foxglove view of the ground station: foxglove-sdk's WebSocket server (`meca ground --foxglove`).
+
+Channels (JSON encoding, jsonschema schemas):
+
+    /scene          foxglove.SceneUpdate of the newest mocap frame, at most SCENE_RATE_HZ: the recorder's
+                    topic, builder (ground.foxglove.scene_update) and schema bytes, so a live view and a
+                    recorded flight open in the same layout
+    /log            foxglove.Log of the station's mission events and robot health changes: the recorder's
+                    topic and schema
+    /fleet          meca.FleetLive: the mission state and one row per robot (a Table panel)
+    /robot/<id>     meca.RobotLive per robot, for Plot panels: speed [m/s] from the mocap frame's velocity,
+                    ring error [m] (distance to the robot's target minus rho, while it has a group), the
+                    age of the frame its agent used [ms], inference latency p99 [us], status latency [ms]
+
+The station only hands over references (`offer_frame` from the bridge thread, `update` from its loop,
+`log_event`): a thread of this class builds and sends the messages at PUBLISH_HZ, and builds none for a
+channel that no client subscribes to. The server binds 127.0.0.1 unless told otherwise.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import queue
+import threading
+from collections.abc import Mapping
+from typing import Any
+
+import foxglove as fg
+
+from ground import foxglove
+from ground.recorder import LOG_TOPIC, SCENE_TOPIC
+from ground.roster import RobotHealth
+from onboard.clock import Clock
+from onboard.protocol import MocapFrame
+
+DEFAULT_PORT = 8765
+DEFAULT_HOST = "127.0.0.1"
+FLEET_TOPIC = "/fleet"
+ROBOT_TOPIC_PREFIX = "/robot/"
+SCENE_RATE_HZ = 20.0
+PUBLISH_HZ = 20.0
+LOGGER_NAME = "meca.ground"
+ROBOT_SCHEMA_NAME = "meca.RobotLive"
+FLEET_SCHEMA_NAME = "meca.FleetLive"
+
+
+def robot_topic(robot_id: str) -> str:
+    """The per-robot plot channel of a robot: /robot/<id>."""
+    return f"{ROBOT_TOPIC_PREFIX}{robot_id}"
+
+
+def topics(robot_ids: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Every topic a live view of these robots advertises."""
+    return (SCENE_TOPIC, LOG_TOPIC, FLEET_TOPIC, *(robot_topic(r) for r in robot_ids))
+
+
+_NUM_OR_NULL = {"type": ["number", "null"]}
+_STR_OR_NULL = {"type": ["string", "null"]}
+ROBOT_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": ROBOT_SCHEMA_NAME,
+    "description": "One robot as the ground station sees it; null where nothing was measured.",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer", "minimum": 0, "description": "station clock [ns]"},
+        "robot_id": {"type": "string"},
+        "health": {"enum": ["alive", "stale", "lost"]},
+        "state": _STR_OR_NULL,
+        "tracked": {"type": "boolean", "description": "the newest mocap frame holds it, valid"},
+        "speed_mps": {**_NUM_OR_NULL, "description": "norm of the mocap velocity [m/s]"},
+        "ring_error_m": {**_NUM_OR_NULL, "description": "distance to its group's target minus rho [m]"},
+        "mocap_age_ms": {**_NUM_OR_NULL, "description": "age of the frame the agent used [ms]"},
+        "inference_p99_us": {**_NUM_OR_NULL, "description": "agent inference latency p99 [us]"},
+        "status_latency_ms": {**_NUM_OR_NULL, "description": "status receive minus send time [ms]"},
+    },
+    "required": [
+        "t_ns",
+        "robot_id",
+        "health",
+        "state",
+        "tracked",
+        "speed_mps",
+        "ring_error_m",
+        "mocap_age_ms",
+        "inference_p99_us",
+        "status_latency_ms",
+    ],
+    "additionalProperties": False,
+}
+FLEET_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": FLEET_SCHEMA_NAME,
+    "description": "The mission state and every robot of the fleet, as the ground station sees them.",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer", "minimum": 0},
+        "fleet": {"type": "string"},
+        "mission_state": _STR_OR_NULL,
+        "mocap_rate_hz": _NUM_OR_NULL,
+        "robots": {"type": "array", "items": {k: v for k, v in ROBOT_SCHEMA.items() if k != "$schema"}},
+    },
+    "required": ["t_ns", "fleet", "mission_state", "mocap_rate_hz", "robots"],
+    "additionalProperties": False,
+}
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def robot_row(
+    robot_id: str,
+    health: RobotHealth | None,
+    frame: MocapFrame | None,
+    groups: Mapping[str, str],
+    rho_m: float | None,
+    t_ns: int,
+) -> dict[str, Any]:
+    """A meca.RobotLive message of one robot."""
+    body = None if frame is None else frame.find(robot_id)
+    speed = ring = None
+    if body is not None and body.velocity_mps is not None:
+        speed = math.hypot(*body.velocity_mps)
+    target_id = groups.get(robot_id)
+    target = None if frame is None or target_id is None else frame.find(target_id)
+    if body is not None and target is not None and rho_m is not None:
+        ring = math.dist(body.position_m, target.position_m) - float(rho_m)
+    return {
+        "t_ns": int(t_ns),
+        "robot_id": robot_id,
+        "health": "lost" if health is None else health.health,
+        "state": None if health is None else health.state,
+        "tracked": body is not None and bool(body.valid),
+        "speed_mps": _num(speed),
+        "ring_error_m": _num(ring),
+        "mocap_age_ms": None if health is None else _num(health.mocap_age_ms),
+        "inference_p99_us": None if health is None else _num(health.inference_p99_us),
+        "status_latency_ms": None if health is None else _num(health.latency_ms),
+    }
+
+
+def _recorder_schema(name: str) -> fg.Schema:
+    """The schema record the recorder writes for a Foxglove well-known name, byte for byte."""
+    return fg.Schema(name=name, encoding="jsonschema", data=foxglove.schema_text(name))
+
+
+class LiveView:
+    """foxglove-sdk WebSocket server publishing the station's scene, log and per-robot channels.
+
+    port 0 lets the OS choose (see `port` once started). radii_m: disc radius per body id or kind, as the
+    recorder's. Thread-safe hand-over: offer_frame, update and log_event may be called from any thread.
+    """
+
+    def __init__(
+        self,
+        fleet: str,
+        robot_ids: tuple[str, ...],
+        clock: Clock,
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        radii_m: Mapping[str, float] | None = None,
+        scene_rate_hz: float = SCENE_RATE_HZ,
+    ) -> None:
+        if not 0 < scene_rate_hz <= PUBLISH_HZ:
+            raise ValueError(f"scene_rate_hz must be in (0, {PUBLISH_HZ:g}] Hz, got {scene_rate_hz}")
+        self.fleet = fleet
+        self.robot_ids = tuple(robot_ids)
+        self.host, self._port = host, int(port)
+        self._clock = clock
+        self._radii_m = {str(k): float(v) for k, v in (radii_m or {}).items()}
+        self._scene_period_ns = round(1e9 / scene_rate_hz)
+        self._frame: MocapFrame | None = None
+        self._state: tuple[
+            Mapping[str, RobotHealth], Mapping[str, str], float | None, str | None, float | None
+        ]
+        self._state = ({}, {}, None, None, None)
+        self._logs: queue.SimpleQueue[tuple[int, str, int]] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._server: Any = None
+        self._channels: dict[str, fg.Channel] = {}
+        self._context: fg.Context | None = None
+
+    @property
+    def port(self) -> int:
+        """The port the server listens on (the chosen one when started with port 0)."""
+        return self._server.port if self._server is not None else self._port
+
+    def start(self) -> None:
+        """Start the WebSocket server, advertise the channels and start the publishing thread."""
+        # Its own context, so the channels of another view or the SDK's globals stay apart; held here, since
+        # the channels close when their context is garbage-collected.
+        self._context = context = fg.Context()
+        self._server = fg.start_server(
+            name=f"meca ground {self.fleet}", host=self.host, port=self._port, context=context
+        )
+        for topic, name in ((SCENE_TOPIC, foxglove.SCENE_UPDATE), (LOG_TOPIC, foxglove.LOG)):
+            self._channels[topic] = fg.Channel(
+                topic, schema=_recorder_schema(name), message_encoding="json", context=context
+            )
+        self._channels[FLEET_TOPIC] = fg.Channel(FLEET_TOPIC, schema=FLEET_SCHEMA, context=context)
+        for rid in self.robot_ids:
+            self._channels[robot_topic(rid)] = fg.Channel(
+                robot_topic(rid), schema=ROBOT_SCHEMA, context=context
+            )
+        self._thread = threading.Thread(target=self._run, name="foxglove-live", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop publishing and stop the server; idempotent."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+        for ch in self._channels.values():
+            ch.close()
+        self._channels.clear()
+        if self._server is not None:
+            with contextlib.suppress(Exception):  # the server may already be down at exit
+                self._server.stop()
+            self._server = None
+        self._context = None
+
+    # --- Hand-over (cheap, any thread) --------------------------------------------------------------------
+
+    def offer_frame(self, frame: MocapFrame) -> None:
+        """The newest mocap frame (the bridge's callback): only stored."""
+        self._frame = frame
+
+    def update(
+        self,
+        robots: Mapping[str, RobotHealth],
+        groups: Mapping[str, str] | None,
+        rho_m: float | None,
+        mission_state: str | None = None,
+        mocap_rate_hz: float | None = None,
+    ) -> None:
+        """The station's roster snapshot, groups (robot id -> target id), rho [m] and mission state: stored as
+        they are (the station replaces them rather than changing them in place)."""
+        self._state = (robots, groups or {}, rho_m, mission_state, mocap_rate_hz)
+
+    def log_event(self, level: str, message: str, t_ns: int | None = None) -> None:
+        """A foxglove.Log line on /log (level: debug, info, warning, error, fatal)."""
+        lvl = foxglove.log_level(level)
+        self._logs.put((lvl, str(message), self._clock.now_ns() if t_ns is None else int(t_ns)))
+
+    # --- Publishing thread --------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        period_s = 1.0 / PUBLISH_HZ
+        last_frame: MocapFrame | None = None
+        next_scene_ns = 0
+        while not self._stop.wait(period_s):
+            try:
+                last_frame, next_scene_ns = self._publish(last_frame, next_scene_ns)
+            except Exception as exc:  # noqa: BLE001 - a bad message must not end the view; the log says why
+                with contextlib.suppress(Exception):
+                    self._log(foxglove.log_level("error"), f"live view: {exc!r}", self._clock.now_ns())
+
+    def _log(self, level: int, message: str, t_ns: int) -> None:
+        ch = self._channels.get(LOG_TOPIC)
+        if ch is not None:
+            ch.log(foxglove.log_message(level, message, t_ns, LOGGER_NAME), log_time=t_ns)
+
+    def _publish(self, last_frame: MocapFrame | None, next_scene_ns: int) -> tuple[MocapFrame | None, int]:
+        channels = self._channels
+        now = self._clock.now_ns()
+        while True:
+            try:
+                level, message, t_ns = self._logs.get_nowait()
+            except queue.Empty:
+                break
+            self._log(level, message, t_ns)
+        frame = self._frame
+        robots, groups, rho, mission_state, rate = self._state
+        scene = channels.get(SCENE_TOPIC)
+        if frame is not None and frame is not last_frame and now >= next_scene_ns and scene is not None:
+            last_frame, next_scene_ns = frame, now + self._scene_period_ns
+            if scene.has_sinks():
+                msg = foxglove.scene_update(frame, dict(groups) or None, rho, frame.t_ns, self._radii_m)
+                scene.log(msg, log_time=now)
+        rows = []
+        fleet = channels.get(FLEET_TOPIC)
+        for rid in self.robot_ids:
+            ch = channels.get(robot_topic(rid))
+            if ch is None or not (ch.has_sinks() or (fleet is not None and fleet.has_sinks())):
+                continue
+            row = robot_row(rid, robots.get(rid), frame, groups, rho, now)
+            rows.append(row)
+            if ch.has_sinks():
+                ch.log(row, log_time=now)
+        if fleet is not None and fleet.has_sinks():
+            fleet.log(
+                {
+                    "t_ns": now,
+                    "fleet": self.fleet,
+                    "mission_state": mission_state,
+                    "mocap_rate_hz": _num(rate),
+                    "robots": rows,
+                },
+                log_time=now,
+            )
+        return last_frame, next_scene_ns
