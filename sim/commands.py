@@ -539,6 +539,13 @@ def add_hil_args(p, out_default: str = "runs/hil") -> None:
         "falls behind real time (default: %(default)s)",
     )
     p.add_argument("--out", default=out_default, help=f"folder for logs and flights (default {out_default})")
+    p.add_argument(
+        "--foxglove",
+        type=int,
+        metavar="PORT",
+        help="serve each mission's live view to Foxglove on ws://127.0.0.1:PORT (`meca ground --foxglove`;\n"
+        "each mission's ground station opens it anew, so Foxglove reconnects between missions)",
+    )
 
 
 def _hil_options(args, missions: int, view: bool, log):
@@ -558,6 +565,7 @@ def _hil_options(args, missions: int, view: bool, log):
         manifest=Path(args.manifest) if args.manifest else None,
         time_scale=args.time_scale,
         view=view,
+        foxglove_port=args.foxglove,
         log=log,
     )
 

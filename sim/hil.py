@@ -58,6 +58,7 @@ class HilOptions:
     manifest: Path | None = None
     time_scale: float = 1.0
     view: bool = False  # the ground station's live view on this terminal (demo)
+    foxglove_port: int | None = None  # each mission's ground station serves Foxglove there (127.0.0.1)
     ready_timeout_s: float = 20.0
     log: Callable[[str], None] = print
 
@@ -429,6 +430,8 @@ def _one_mission(run: _Run, m: int, seed: int) -> MissionResult:
     ]
     if not opts.view:
         args.append("--no-view")
+    if opts.foxglove_port is not None:
+        args += ["--foxglove", str(opts.foxglove_port)]
     name = f"ground-{m}"
     proc = kids.start(name, args, stdout_to_terminal=opts.view)  # the live view goes to this terminal
     pending = list(res.faults)
