@@ -116,8 +116,9 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
         const=8765,  # ground.foxglove_live.DEFAULT_PORT (this module imports only the standard library)
         type=int,
         metavar="PORT",
-        help="serve a live view to Foxglove on ws://HOST:PORT (PORT default 8765): the scene and log as a "
-        "recording has them, a fleet table and per-robot plot channels (deploy/foxglove/layout.json)",
+        help="serve a live view to Foxglove on ws://HOST:PORT (PORT default 8765): the scene, log, mocap, "
+        "statuses and mission state as a recording has them, and fleet and per-robot channels "
+        "(deploy/foxglove/layout.json)",
     )
     ground.add_argument(
         "--foxglove-host",

@@ -7,19 +7,30 @@ Channels (JSON encoding, jsonschema schemas):
                     recorded flight open in the same layout
     /log            foxglove.Log of the station's mission events and robot health changes: the recorder's
                     topic and schema
+    meca/<fleet>/mocap                  meca.MocapFrame: the newest frame, at most SCENE_RATE_HZ
+    meca/<fleet>/robot/<id>/status      meca.RobotStatus of each robot, its newest at PUBLISH_HZ
+    meca/<fleet>/ground/mission_state   meca.MissionState, the newest at PUBLISH_HZ
+                    the fleet's own topics as the recorder records them: the key as topic, the payload
+                    bytes as they came over zenoh (those that pass strict decoding), the JSON Schema of
+                    onboard.protocol.SCHEMAS with the recorder's bytes (`wire_schema`). They need the
+                    station's zenoh session (`session`); deploy/foxglove/layout.json reads only these and
+                    /scene and /log, so it shows a live station and a recorded flight alike
     /fleet          meca.FleetLive: the mission state and one row per robot (a Table panel)
     /robot/<id>     meca.RobotLive per robot, for Plot panels: speed [m/s] from the mocap frame's velocity,
                     ring error [m] (distance to the robot's target minus rho, while it has a group), the
                     age of the frame its agent used [ms], inference latency p99 [us], status latency [ms]
 
 The station only hands over references (`offer_frame` from the bridge thread, `update` from its loop,
-`log_event`): a thread of this class builds and sends the messages at PUBLISH_HZ, and builds none for a
-channel that no client subscribes to. The server binds 127.0.0.1 unless told otherwise.
+`log_event`; the zenoh callbacks of the fleet topics only store the newest payload): a thread of this class
+builds and sends the messages at PUBLISH_HZ, and builds none for a channel that no client subscribes to. A
+client that goes away, cleanly or not, is the SDK server's business: the thread and the other clients go on.
+The server binds 127.0.0.1 unless told otherwise.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import queue
 import threading
@@ -31,6 +42,7 @@ import foxglove as fg
 from ground import foxglove
 from ground.recorder import LOG_TOPIC, SCENE_TOPIC
 from ground.roster import RobotHealth
+from onboard import keys, protocol
 from onboard.clock import Clock
 from onboard.protocol import MocapFrame
 
@@ -50,9 +62,29 @@ def robot_topic(robot_id: str) -> str:
     return f"{ROBOT_TOPIC_PREFIX}{robot_id}"
 
 
-def topics(robot_ids: tuple[str, ...] | list[str]) -> tuple[str, ...]:
-    """Every topic a live view of these robots advertises."""
-    return (SCENE_TOPIC, LOG_TOPIC, FLEET_TOPIC, *(robot_topic(r) for r in robot_ids))
+def fleet_topics(fleet: str, robot_ids: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The fleet's own topics (zenoh keys) a live view with a session relays, as the recorder records them."""
+    return (
+        keys.mocap(fleet),
+        keys.mission_state(fleet),
+        *(keys.robot_status(fleet, r) for r in robot_ids),
+    )
+
+
+def topics(robot_ids: tuple[str, ...] | list[str], fleet: str | None = None) -> tuple[str, ...]:
+    """Every topic a live view of these robots advertises (with `fleet`: the relayed fleet topics too)."""
+    relayed = () if fleet is None else fleet_topics(fleet, robot_ids)
+    return (SCENE_TOPIC, LOG_TOPIC, *relayed, FLEET_TOPIC, *(robot_topic(r) for r in robot_ids))
+
+
+def wire_schema(name: str) -> bytes:
+    """The JSON Schema of a fleet message (onboard.protocol.SCHEMAS) with the bytes the recorder writes for it
+    (ground.recorder.FlightRecorder._write_sample)."""
+    return json.dumps(protocol.SCHEMAS[name], indent=1).encode()
+
+
+def _wire_class(topic: str) -> type:
+    return protocol.MESSAGE_TYPES[protocol.TOPIC_SCHEMAS[keys.parse(topic).topic]]
 
 
 _NUM_OR_NULL = {"type": ["number", "null"]}
@@ -149,7 +181,8 @@ class LiveView:
     """foxglove-sdk WebSocket server publishing the station's scene, log and per-robot channels.
 
     port 0 lets the OS choose (see `port` once started). radii_m: disc radius per body id or kind, as the
-    recorder's. Thread-safe hand-over: offer_frame, update and log_event may be called from any thread.
+    recorder's. session: the station's zenoh session, whose fleet topics (`fleet_topics`) are relayed; None:
+    none are. Thread-safe hand-over: offer_frame, update and log_event may be called from any thread.
     """
 
     def __init__(
@@ -161,6 +194,7 @@ class LiveView:
         port: int = DEFAULT_PORT,
         radii_m: Mapping[str, float] | None = None,
         scene_rate_hz: float = SCENE_RATE_HZ,
+        session: Any = None,
     ) -> None:
         if not 0 < scene_rate_hz <= PUBLISH_HZ:
             raise ValueError(f"scene_rate_hz must be in (0, {PUBLISH_HZ:g}] Hz, got {scene_rate_hz}")
@@ -181,6 +215,12 @@ class LiveView:
         self._server: Any = None
         self._channels: dict[str, fg.Channel] = {}
         self._context: fg.Context | None = None
+        self._session = session
+        self._subscribers: list[Any] = []
+        # newest payload per relayed topic: (bytes, receive time [ns]), replaced whole by the zenoh callbacks
+        self._raw: dict[str, tuple[bytes, int]] = {}
+        self._raw_topics = fleet_topics(fleet, self.robot_ids) if session is not None else ()
+        self._mocap_topic = keys.mocap(fleet)
 
     @property
     def port(self) -> int:
@@ -204,12 +244,30 @@ class LiveView:
             self._channels[robot_topic(rid)] = fg.Channel(
                 robot_topic(rid), schema=ROBOT_SCHEMA, context=context
             )
+        for topic in self._raw_topics:
+            name = _wire_class(topic).SCHEMA_NAME
+            schema = fg.Schema(name=name, encoding="jsonschema", data=wire_schema(name))
+            self._channels[topic] = fg.Channel(topic, schema=schema, message_encoding="json", context=context)
+        if self._session is not None:
+            wanted = set(self._raw_topics)
+
+            def on_sample(sample: Any) -> None:
+                key = str(sample.key_expr)
+                if key in wanted:
+                    self._raw[key] = (sample.payload.to_bytes(), self._clock.now_ns())
+
+            for key in (keys.mocap(self.fleet), keys.mission_state(self.fleet), keys.all_status(self.fleet)):
+                self._subscribers.append(self._session.declare_subscriber(key, on_sample))
         self._thread = threading.Thread(target=self._run, name="foxglove-live", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
         """Stop publishing and stop the server; idempotent."""
         self._stop.set()
+        for sub in self._subscribers:
+            with contextlib.suppress(Exception):  # the session may already be closed
+                sub.undeclare()
+        self._subscribers.clear()
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
@@ -251,9 +309,12 @@ class LiveView:
         period_s = 1.0 / PUBLISH_HZ
         last_frame: MocapFrame | None = None
         next_scene_ns = 0
+        sent: dict[str, bytes] = {}  # the payload last sent per relayed topic
+        next_mocap_ns = [0]
         while not self._stop.wait(period_s):
             try:
                 last_frame, next_scene_ns = self._publish(last_frame, next_scene_ns)
+                self._relay(sent, next_mocap_ns)
             except Exception as exc:  # noqa: BLE001 - a bad message must not end the view; the log says why
                 with contextlib.suppress(Exception):
                     self._log(foxglove.log_level("error"), f"live view: {exc!r}", self._clock.now_ns())
@@ -302,3 +363,92 @@ class LiveView:
                 log_time=now,
             )
         return last_frame, next_scene_ns
+
+    def _relay(self, sent: dict[str, bytes], next_mocap_ns: list[int]) -> None:
+        """The newest payload of each relayed fleet topic, once, if a client subscribes and it decodes strictly
+        (the recorder keeps the others apart, on a raw channel that this view does not have); mocap at most
+        at the scene's rate."""
+        now = self._clock.now_ns()
+        for topic in self._raw_topics:
+            got = self._raw.get(topic)
+            ch = self._channels.get(topic)
+            if got is None or ch is None or sent.get(topic) is got[0] or not ch.has_sinks():
+                continue
+            if topic == self._mocap_topic:
+                if now < next_mocap_ns[0]:
+                    continue
+                next_mocap_ns[0] = now + self._scene_period_ns
+            payload, recv_ns = got
+            sent[topic] = payload
+            try:
+                protocol.decode(_wire_class(topic), payload)
+            except protocol.WireError:
+                continue
+            ch.log(payload, log_time=recv_ns)
+
+
+# --- The layout (deploy/foxglove/layout.json) -----------------------------------------------------------------
+
+
+def _plot(title: str, series: list[tuple[str, str]]) -> Any:
+    from foxglove import layouts as fl
+
+    paths = [
+        fl.PlotSeries(label=label, value=value, timestamp_method="receiveTime") for label, value in series
+    ]
+    return fl.PlotPanel(title=title, config=fl.PlotConfig(paths=paths))
+
+
+def layout(fleet: str, robot_ids: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """The Foxglove layout of deploy/foxglove/layout.json, built with foxglove-sdk's layout builder: it reads
+    only topics that a live view and a flight log both carry (/scene, /log and the fleet's own topics), so it
+    opens either alike. Plots use message paths on the status and mocap topics (a filter picks a robot's
+    body out of the frame)."""
+    from foxglove import layouts as fl
+
+    status = {r: keys.robot_status(fleet, r) for r in robot_ids}
+    mocap, state = keys.mocap(fleet), keys.mission_state(fleet)
+
+    def body(rid: str, axis: int) -> str:
+        return f'{mocap}.bodies[:]{{id=="{rid}"}}.velocity_mps[{axis}]'
+
+    def item(proportion: float, panel: Any) -> Any:
+        return fl.SplitItem(proportion=proportion, content=panel)
+
+    arena = fl.ThreeDeePanel(
+        title="arena",
+        config=fl.ThreeDeeConfig(
+            layers={
+                "grid": fl.BaseRendererGridLayerSettings(layer_id="foxglove.Grid", frame_id=foxglove.FRAME_ID)
+            },
+            topics={SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)},
+            follow_tf=foxglove.FRAME_ID,
+        ),
+    )
+    left = fl.SplitContainer(
+        direction="column",
+        items=[
+            item(3, arena),
+            item(2, fl.LogPanel(title="events", config=fl.LogConfig(topic_to_render=LOG_TOPIC))),
+        ],
+    )
+    right = fl.SplitContainer(
+        direction="column",
+        items=[
+            item(2, fl.TablePanel(title="mocap bodies", config=fl.TableConfig(topic_path=f"{mocap}.bodies"))),
+            item(2, fl.RawMessagesPanel(title="mission", config=fl.RawMessagesConfig(topic_path=state))),
+            item(2, _plot("velocity x [m/s] (mocap)", [(r, body(r, 0)) for r in robot_ids])),
+            item(2, _plot("velocity y [m/s] (mocap)", [(r, body(r, 1)) for r in robot_ids])),
+            item(
+                2, _plot("mocap age at the agent [ms]", [(r, f"{t}.mocap_age_ms") for r, t in status.items()])
+            ),
+            item(2, _plot("inference p99 [us]", [(r, f"{t}.latency_p99_us") for r, t in status.items()])),
+        ],
+    )
+    built = fl.Layout(content=fl.SplitContainer(direction="row", items=[item(3, left), item(2, right)]))
+    return json.loads(built.to_json())
+
+
+def layout_text(fleet: str, robot_ids: tuple[str, ...] | list[str]) -> str:
+    """`layout` as the file holds it."""
+    return json.dumps(layout(fleet, robot_ids), indent=2) + "\n"

@@ -146,6 +146,7 @@ def _open_foxglove(station: GroundStation, opts: StationOptions) -> Any:
         host=opts.foxglove_host,
         port=opts.foxglove_port,
         radii_m=body_radii(station.fleet, station.mission_cfg),
+        session=station.zs.session,  # the fleet topics, relayed as the recorder records them
     )
     try:
         live.start()
