@@ -51,6 +51,17 @@ def _recv_json(ws, op: str, timeout_s: float = 5.0) -> dict:
                 return msg
 
 
+def advertised(ws, want: set[str], timeout_s: float = 5.0) -> dict[str, dict]:
+    """topic -> channel of the server's advertise messages, once every topic of `want` was advertised."""
+    channels: dict[str, dict] = {}
+    deadline = time.monotonic() + timeout_s
+    while not want <= set(channels) and time.monotonic() < deadline:
+        for ch in _recv_json(ws, "advertise", deadline - time.monotonic())["channels"]:
+            channels[ch["topic"]] = ch
+    assert want <= set(channels), sorted(channels)
+    return channels
+
+
 def test_meca_ground_foxglove_defaults_to_port_8765_on_loopback():
     parser = build_parser()
     assert parser.parse_args(["ground"]).foxglove is None
@@ -76,12 +87,7 @@ def test_a_foxglove_client_gets_the_scene_and_robot_channels_as_valid_json(hub, 
             assert ws.subprotocol in SUBPROTOCOLS
             info = _recv_json(ws, "serverInfo")
             assert info["name"].startswith("meca ground")
-            channels: dict[str, dict] = {}
-            deadline = time.monotonic() + 5.0
-            while not set(topics(IDS, FLEET)) <= set(channels) and time.monotonic() < deadline:
-                for ch in _recv_json(ws, "advertise", deadline - time.monotonic())["channels"]:
-                    channels[ch["topic"]] = ch
-            assert set(topics(IDS, FLEET)) <= set(channels), sorted(channels)
+            channels = advertised(ws, set(topics(IDS, FLEET)))
             # the recorder's schema names and bytes: a live view and a flight log are read the same way
             assert channels[SCENE_TOPIC]["schemaName"] == foxglove.SCENE_UPDATE
             assert channels[LOG_TOPIC]["schemaName"] == foxglove.LOG
@@ -163,13 +169,7 @@ def test_a_foxglove_client_gets_the_scene_and_robot_channels_as_valid_json(hub, 
 def _connect(stack: contextlib.ExitStack, port: int):
     url = f"ws://127.0.0.1:{port}"
     ws = stack.enter_context(websockets_sync.connect(url, subprotocols=list(SUBPROTOCOLS), open_timeout=5.0))
-    channels: dict[str, dict] = {}
-    deadline = time.monotonic() + 5.0
-    while not set(topics(IDS, FLEET)) <= set(channels) and time.monotonic() < deadline:
-        for ch in _recv_json(ws, "advertise", deadline - time.monotonic())["channels"]:
-            channels[ch["topic"]] = ch
-    assert set(topics(IDS, FLEET)) <= set(channels), sorted(channels)
-    return ws, channels
+    return ws, advertised(ws, set(topics(IDS, FLEET)))
 
 
 def _subscribe(ws, channels: dict[str, dict], wanted: dict[int, str]) -> None:

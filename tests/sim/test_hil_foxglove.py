@@ -19,7 +19,7 @@ websockets_sync = pytest.importorskip("websockets.sync.client")
 pytest.importorskip("foxglove")
 
 from ground.foxglove_live import SCENE_TOPIC, robot_topic  # noqa: E402
-from tests.ground.test_foxglove_live import MESSAGE_DATA, SUBPROTOCOLS, _recv_json  # noqa: E402
+from tests.ground.test_foxglove_live import MESSAGE_DATA, SUBPROTOCOLS, advertised  # noqa: E402
 
 pytestmark = [pytest.mark.hil, pytest.mark.slow]
 
@@ -50,12 +50,8 @@ def test_a_foxglove_client_gets_valid_scene_and_plot_messages_while_a_hil_missio
     got: dict[int, list[dict]] = {1: [], 2: []}
     try:
         with _connect(port, proc) as ws:
-            channels: dict[str, dict] = {}
             wanted = {1: SCENE_TOPIC, 2: robot_topic("r1")}
-            deadline = time.monotonic() + 10.0
-            while not set(wanted.values()) <= set(channels) and time.monotonic() < deadline:
-                for ch in _recv_json(ws, "advertise", deadline - time.monotonic())["channels"]:
-                    channels[ch["topic"]] = ch
+            channels = advertised(ws, set(wanted.values()), timeout_s=10.0)
             validators = {}
             for sid, topic in wanted.items():
                 schema = json.loads(channels[topic]["schema"])
