@@ -266,7 +266,7 @@ class FleetWatch:
                     continue
                 if self.verifier is not None and msg.robot_id in self.verifier.keys:
                     try:
-                        self.verifier.verify(payload or b"", msg.robot_id)
+                        self.verifier.check(msg, msg.robot_id)
                     except WireError as exc:
                         self.roster.counters.unauthenticated += 1
                         self.last_rejection = str(exc)

@@ -128,7 +128,12 @@ class RobotVerifier:
         self._lock = threading.Lock()
 
     def verify(self, payload: bytes, robot_id: str | None = None) -> RobotCommand | RobotStatus:
-        msg = decode(self.cls, payload)
+        return self.check(decode(self.cls, payload), robot_id)
+
+    def check(
+        self, msg: RobotCommand | RobotStatus, robot_id: str | None = None
+    ) -> RobotCommand | RobotStatus:
+        """`verify` of a message the caller decoded already (with `decode`, as `verify` does)."""
         name = self.cls.__name__
         if robot_id is not None and msg.robot_id != robot_id:
             raise AuthError("wrong_robot", f"{name} of {msg.robot_id!r} on {robot_id!r}'s topic")

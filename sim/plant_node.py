@@ -238,7 +238,7 @@ class PlantNode:
             self.counts["commands_unknown_robot"] += 1
             return
         try:
-            self.cmd_verifier.verify(payload, robot_id)
+            self.cmd_verifier.check(cmd, robot_id)
         except AuthError as exc:
             self.counts["commands_rejected"] += 1
             if self._rejects_logged_ns is None or recv_ns - self._rejects_logged_ns >= 1_000_000_000:
