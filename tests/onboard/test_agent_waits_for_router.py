@@ -11,34 +11,18 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import free_port, wait_until
+from tests.ground import test_mission_cli
 from tests.ground.helpers import Files, Hub, start_real_agents, stop_processes, write_files
 from tests.ground.test_station import StateWatch
 
 pytestmark = pytest.mark.slow
 
+model = test_mission_cli.model  # the fixture: a small exported policy and its manifest
+
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT_CONFIG = ROOT / "deploy" / "zenoh" / "client-robot.json5"
 EXAMPLE_ENDPOINT = "tcp/192.168.1.10:7447"
 IDS3 = ("r1", "r2", "r3")
-
-
-@pytest.fixture(scope="module")
-def model(tmp_path_factory):
-    pytest.importorskip("torch")
-    pytest.importorskip("onboard.agent")
-    import torch
-
-    from training.export import export_onnx, update_manifest
-    from training.networks import Actor, ActorConfig
-
-    folder = tmp_path_factory.mktemp("model")
-    torch.manual_seed(0)
-    path = folder / "policy.onnx"
-    meta = export_onnx(
-        Actor(ActorConfig(hidden=32)).eval(), path, {"robots": 5, "targets": 2, "obstacles": 2}
-    )
-    update_manifest(folder / "manifest.yaml", "policy", path, meta)
-    return path, folder / "manifest.yaml"
 
 
 def robot_client_json5(port: int) -> str:
@@ -66,6 +50,17 @@ def _heard(watch: StateWatch, robot_id: str, statuses: int) -> bool:
     return health.token and health.statuses >= statuses
 
 
+def _router_hears(port: int, folder: Path) -> tuple[Hub, StateWatch]:
+    """A router on `port` and a watch of it, once it hears r1's token and three of its statuses."""
+    hub = Hub(port)
+    watch = StateWatch(port, IDS3)
+    assert wait_until(lambda: _heard(watch, "r1", 3), timeout_s=10.0), (
+        watch.roster.health_of("r1"),
+        _log(folder, "r1"),
+    )
+    return hub, watch
+
+
 def _log(folder: Path, robot_id: str) -> str:
     return (folder / f"{robot_id}.log").read_text(encoding="utf-8", errors="replace")
 
@@ -87,12 +82,7 @@ def test_an_agent_started_before_the_router_waits_for_it_and_reconnects_to_a_new
         time.sleep(3.0)
         assert agent.poll() is None, f"the agent exited with {agent.returncode}:\n{_log(tmp_path, 'r1')}"
 
-        hub = Hub(port)
-        watch = StateWatch(port, IDS3)
-        assert wait_until(lambda: _heard(watch, "r1", 3), timeout_s=10.0), (
-            watch.roster.health_of("r1"),
-            _log(tmp_path, "r1"),
-        )
+        hub, watch = _router_hears(port, tmp_path)
 
         # The router goes away: the agent keeps running and retrying.
         watch.close()
@@ -102,12 +92,7 @@ def test_an_agent_started_before_the_router_waits_for_it_and_reconnects_to_a_new
         assert agent.poll() is None, f"the agent exited with {agent.returncode}:\n{_log(tmp_path, 'r1')}"
 
         # A new router on the same port: the agent's session reconnects and its statuses flow again.
-        hub = Hub(port)
-        watch = StateWatch(port, IDS3)
-        assert wait_until(lambda: _heard(watch, "r1", 3), timeout_s=10.0), (
-            watch.roster.health_of("r1"),
-            _log(tmp_path, "r1"),
-        )
+        hub, watch = _router_hears(port, tmp_path)
         assert agent.poll() is None
         agent.send_signal(signal.SIGTERM)
         assert agent.wait(timeout=10) == 0, _log(tmp_path, "r1")
