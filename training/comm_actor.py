@@ -118,6 +118,8 @@ class CommActor(nn.Module):
         self.gru_x = nn.Linear(H, 3 * H)
         self.gru_h = nn.Linear(H, 3 * H)
         self.policy_head = _mlp([H, H, spec.N_ACTIONS], last_activation=False)
+        self.dedupe_members = True  # compute what a batch repeats once (`outputs_flat`)
+        self._projections: dict[int, torch.Tensor] = {}  # row hashes of `_distinct_members`, per width
         with torch.no_grad():
             self.policy_head[-1].weight.mul_(_POLICY_OUT_GAIN)
             self.policy_head[-1].bias.zero_()
@@ -178,6 +180,32 @@ class CommActor(nn.Module):
         n = torch.tanh(xn + r * hn)
         return (1.0 - z) * n + z * h
 
+    def _distinct_members(self, parts: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Flat member inputs (MT, ...) -> (first, inverse): a row of each distinct member observation and,
+        per row, the index of its observation among them; None when every row is distinct.
+
+        Rows are hashed by a fixed random projection in float64 and grouped by hash; the grouping is then
+        checked exactly (every row equal to its group's first), else None, so a hash collision costs only
+        the saving, never a wrong output."""
+        mt = parts[0].shape[0]
+        key = torch.cat([p.reshape(mt, -1) for p in parts], dim=-1).detach()
+        proj = self._hash_projection(key.shape[1], key.device)
+        uniq, inverse = torch.unique(key.double() @ proj, return_inverse=True)
+        if uniq.shape[0] == mt:
+            return None
+        first = torch.full((uniq.shape[0],), mt, dtype=torch.int64, device=key.device)
+        first.scatter_reduce_(0, inverse, torch.arange(mt, device=key.device), reduce="amin")
+        if not torch.equal(key[first][inverse], key):
+            return None
+        return first, inverse
+
+    def _hash_projection(self, width: int, device: torch.device) -> torch.Tensor:
+        proj = self._projections.get(width)
+        if proj is None:
+            gen = torch.Generator().manual_seed(width)
+            proj = self._projections[width] = torch.rand(width, generator=gen, dtype=torch.float64) + 0.5
+        return proj.to(device)
+
     # --- the actor interface of training.networks.Actor -----------------------------------------------------
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         return self.outputs(obs).logits
@@ -207,29 +235,69 @@ class CommActor(nn.Module):
         obstacles: torch.Tensor,
         obstacles_mask: torch.Tensor,
     ) -> ActorOutputs:
-        """Team rows with one batch dim (M, T, ...), positional in `spec.OBS_KEYS` order."""
+        """Team rows with one batch dim (M, T, ...), positional in `spec.OBS_KEYS` order.
+
+        What a batch repeats is computed once (`dedupe_members`; exact, see `_distinct_members`):
+        - h0 of each distinct member observation: a team's rows hold copies of the same members
+          (`sim.comm_policy.team_view`), so a batch of whole teams (a rollout step, a PPO minibatch of
+          env-steps, a DAgger minibatch of team blocks) repeats each T times;
+        - the rounds before the last, once per distinct team: a member's state after them depends only on
+          the row's members (the same multiset of observations), not on their order, so rows holding the
+          same team (every row of a team when it has at most T robots) share it. The last round updates
+          member 0 of each row alone.
+        The encoder and the first round are the actor's cost; both drop by about T for whole teams.
+        """
         m, t = ego.shape[:2]
-        h = self.encode(
-            ego.reshape(m * t, -1),
-            targets.reshape(m * t, *targets.shape[2:]),
-            targets_mask.reshape(m * t, *targets_mask.shape[2:]),
-            obstacles.reshape(m * t, *obstacles.shape[2:]),
-            obstacles_mask.reshape(m * t, *obstacles_mask.shape[2:]),
-        ).reshape(m, t, -1)
+        mt = m * t
+        parts = (
+            ego.reshape(mt, -1),
+            targets.reshape(mt, *targets.shape[2:]),
+            targets_mask.reshape(mt, *targets_mask.shape[2:]),
+            obstacles.reshape(mt, *obstacles.shape[2:]),
+            obstacles_mask.reshape(mt, *obstacles_mask.shape[2:]),
+        )
+        distinct = self._distinct_members(parts) if self.dedupe_members and mt > 1 else None
+        if distinct is None:
+            h = self.encode(*parts).reshape(m, t, -1)
+        else:
+            first, member_id = distinct
+            h = self.encode(*(p[first] for p in parts))[member_id].reshape(m, t, -1)
         adj = comm_adjacency(ego, robots_mask, self.local)  # (M, T, T)
         rounds = self.config.comm_rounds
-        h_self = h[:, 0]
-        for r in range(rounds):
-            # Only member 0's state is read after the last round: that round updates member 0 alone.
-            last = r == rounds - 1
-            recv = slice(0, 1) if last else slice(None)
-            sent = self.msg_h(h).unsqueeze(-3)  # (M, 1, T, H): each sender mapped once
-            h_new = self._update(h[:, recv], ego[:, recv], sent, ego.unsqueeze(-3), adj[:, recv])
-            if last:
-                h_self = h_new[:, 0]
+        if rounds == 0:
+            return ActorOutputs(self.head(h[:, 0]), h[:, 0], None)
+        if rounds > 1:
+            if distinct is None:
+                h = self._rounds(h, ego, adj, rounds - 1)
             else:
-                h = h_new
+                h = self._team_rounds(h, ego, adj, member_id.reshape(m, t), rounds - 1)
+        sent = self.msg_h(h).unsqueeze(-3)  # (M, 1, T, H): each sender mapped once
+        h_self = self._update(h[:, :1], ego[:, :1], sent, ego.unsqueeze(-3), adj[:, :1])[:, 0]
         return ActorOutputs(self.head(h_self), h_self, None)
+
+    def _rounds(self, h: torch.Tensor, ego: torch.Tensor, adj: torch.Tensor, n: int) -> torch.Tensor:
+        """n rounds updating every member of rows (M, T, ...)."""
+        for _ in range(n):
+            h = self._update(h, ego, self.msg_h(h).unsqueeze(-3), ego.unsqueeze(-3), adj)
+        return h
+
+    def _team_rounds(self, h, ego, adj, member_id: torch.Tensor, n: int) -> torch.Tensor:
+        """`_rounds` run on one row per distinct team (rows whose sorted member ids agree) and mapped back:
+        member p of row a takes the state of the same member in its team's first row."""
+        m = h.shape[0]
+        ids, order = torch.sort(member_id, dim=1, stable=True)  # (M, T): the team and where each id sits
+        teams, team_of = torch.unique(ids, dim=0, return_inverse=True)
+        if teams.shape[0] == m:
+            return self._rounds(h, ego, adj, n)
+        rep = torch.full((teams.shape[0],), m, dtype=torch.int64, device=h.device)
+        rep.scatter_reduce_(0, team_of, torch.arange(m, device=h.device), reduce="amin")
+        h_rep = self._rounds(h[rep], ego[rep], adj[rep], n)  # (U, T, H)
+        hidden = h.shape[-1]
+        # the team's states in sorted-id order, then back to each row's own order
+        in_rep = order[rep][team_of]  # (M, T): position in the first row of the k-th smallest id
+        sorted_h = torch.gather(h_rep[team_of], 1, in_rep.unsqueeze(-1).expand(-1, -1, hidden))
+        back = torch.argsort(order, dim=1)  # position in the sorted order of each of the row's members
+        return torch.gather(sorted_h, 1, back.unsqueeze(-1).expand(-1, -1, hidden))
 
 
 __all__ = ["COMM_ARCHS", "COMM_SET_ORDERS", "CommActor", "SetLSTM", "comm_adjacency"]

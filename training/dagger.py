@@ -94,6 +94,9 @@ class DaggerMixin:
             actions = np.where(use_exp, a_exp, a_learn.numpy())
             for k in spec.OBS_KEYS:
                 bufs[k].append(obs[k].reshape((-1, *obs[k].shape[2:])).copy())
+            if "block" in bufs:  # team rows: each env-step's rows form one block (see _dagger_order)
+                bufs["block"].append(np.repeat(np.arange(env.n_envs) + self._next_block, env.n_robots))
+                self._next_block += env.n_envs
             labels.append(a_exp.reshape(-1))
             snap = _Snap(env.world.robot_pos.copy(), env.world.target_pos.copy())
             seen = {"targets": obs["targets"].copy(), "targets_mask": obs["targets_mask"].copy()}
@@ -114,6 +117,11 @@ class DaggerMixin:
     def _dagger_iteration(self, stage: int) -> dict:
         c, d = self.cfg, self.cfg.dagger
         bufs = {k: [] for k in spec.OBS_KEYS}
+        team_rows = self.actor.config.is_comm
+        if team_rows:
+            bufs["block"] = []
+            old = self.dagger_data
+            self._next_block = int(old["block"].max()) + 1 if old is not None and "block" in old else 0
         labels: list = []
         m_labels: list = []
         m_masks: list = []
@@ -134,15 +142,16 @@ class DaggerMixin:
         if self.dagger_data is None:
             self.dagger_data = new
         else:
-            self.dagger_data = {
-                k: np.concatenate([self.dagger_data[k], new[k]])[-d.buffer_samples :] for k in new
-            }
+            old = self.dagger_data
+            if team_rows and "block" not in old:  # data of a run before blocks were kept: one row each
+                old = {**old, "block": -1 - np.arange(old["label"].shape[0], dtype=np.int64)}
+            self.dagger_data = {k: np.concatenate([old[k], new[k]])[-d.buffer_samples :] for k in new}
         data = {k: torch.from_numpy(v) for k, v in self.dagger_data.items()}
         n = data["label"].shape[0]
         opt = torch.optim.Adam(self.actor.policy_parameters(), lr=d.lr)
         losses = []
         for _ in range(d.epochs):
-            perm = torch.randperm(n, generator=self.gen)
+            perm = self._dagger_order(data.get("block"), n)
             for start in range(0, n, d.minibatch):
                 idx = perm[start : start + d.minibatch]
                 logits = self.actor({k: data[k][idx] for k in spec.OBS_KEYS})
@@ -163,6 +172,18 @@ class DaggerMixin:
         self.state.agent_samples += samples
         out["agent_samples"] = samples
         return out
+
+    def _dagger_order(self, block: torch.Tensor | None, n: int) -> torch.Tensor:
+        """The order of one epoch over the aggregated rows: a random permutation, or for team rows (the comm
+        archs) the blocks of one env-step each in random order, a block's rows together. A minibatch then
+        holds whole teams, whose repeated member observations the actor encodes once
+        (`training.comm_actor.CommActor._encode_members`); a minibatch of 4096 rows still mixes ~700 teams
+        from every iteration kept."""
+        if block is None:
+            return torch.randperm(n, generator=self.gen)
+        ids, inverse = torch.unique(block, return_inverse=True)
+        rank = torch.randperm(ids.shape[0], generator=self.gen)[inverse]
+        return torch.sort(rank, stable=True).indices
 
     def _dagger_ahead(self) -> bool:
         """Whether a DAgger iteration is still to come (otherwise the aggregated data set can go)."""

@@ -307,3 +307,32 @@ def test_a_tiny_mappo_run_with_dagger_and_ppo(arch, tmp_path):
     assert resumed.env.comm_view == VIEWS[arch]
     resumed.run(max_updates=1)
     assert resumed.state.global_update == 3
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_encoding_each_distinct_member_once_changes_no_output_or_gradient(arch):
+    """Team rows repeat every member's observation; the actor encodes each once. Logits and gradients of a
+    batch of whole teams, rows shuffled, equal those of encoding every row, and fewer rows reach the encoder."""
+    env = VecEnv(4, 6, 2, 2, seed=3, comm_view=VIEWS[arch])
+    obs = env.reset()
+    for _ in range(3):
+        obs, _, _, _ = env.step(np.random.default_rng(0).integers(0, spec.N_ACTIONS, (4, 6)))
+    perm = torch.randperm(24, generator=torch.Generator().manual_seed(0))
+    flat = {k: torch.from_numpy(v.reshape(24, *v.shape[2:]))[perm] for k, v in obs.items()}
+    results = []
+    for dedupe in (True, False):
+        actor = make_actor(arch).train()
+        actor.dedupe_members = dedupe
+        encoded: list[int] = []
+        hook = actor.f_ego.register_forward_hook(lambda m, i, o, seen=encoded: seen.append(i[0].shape[0]))
+        logits = actor(flat)
+        hook.remove()
+        (logits * torch.linspace(-1, 1, logits.numel()).reshape(logits.shape)).sum().backward()
+        grads = [p.grad.clone() for p in actor.parameters()]
+        results.append((logits.detach(), grads, encoded[0]))
+    (l1, g1, n1), (l0, g0, n0) = results
+    torch.testing.assert_close(l1, l0, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g1, g0, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)  # float sums in another order
+    assert n0 == 24 * 6  # every member of every row
+    assert n1 <= 4 * 6 + 1  # each robot of each episode once (plus one all-zero padded member, if any)
