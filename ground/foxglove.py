@@ -1,5 +1,5 @@
-"""Foxglove well-known messages for flight logs: pure builders of foxglove.SceneUpdate and foxglove.Log, and
-their JSON Schemas.
+"""Foxglove well-known messages for flight logs: pure builders of foxglove.SceneUpdate, foxglove.FrameTransforms
+and foxglove.Log, and their JSON Schemas.
 
 Foxglove renders a JSON-encoded MCAP channel as a 3D scene or a log panel when the channel's schema has the
 exact well-known name (`foxglove.SceneUpdate`, `foxglove.Log`) and the message fields match the upstream schemas
@@ -8,7 +8,12 @@ exact well-known name (`foxglove.SceneUpdate`, `foxglove.Log`) and the message f
 `generated_schema` builds the same structure here (a test checks it against the upstream files), so a recorder
 never depends on that folder at run time.
 
-Coordinates: the world frame `world` of the mocap system, x and y in metres on the floor, z up.
+Coordinates: the world frame `world` of the mocap system, x and y in metres on the floor, z up. Every robot
+and target also has a frame of its own, `<kind>/<id>` (`body_frame_id`: the id of its scene entity too), at
+its mocap pose: `frame_transforms` gives the transforms world -> body of one mocap frame (yaw about z from
+the body's `yaw_rad`, 0 when the source gives none), with the scene's time stamp, so Foxglove draws each
+body's axes where the scene draws its disc. The scene entities stay in `world` (their poses are the same
+positions), so a scene reads the same with or without the transforms, as recordings made before them do.
 """
 
 from __future__ import annotations
@@ -26,9 +31,12 @@ from onboard.protocol import MocapBody, MocapFrame
 
 SCENE_UPDATE = "foxglove.SceneUpdate"
 LOG = "foxglove.Log"
-SCHEMA_NAMES = (SCENE_UPDATE, LOG)
+FRAME_TRANSFORMS = "foxglove.FrameTransforms"
+SCHEMA_NAMES = (SCENE_UPDATE, LOG)  # the upstream files the shared folder holds
+KNOWN_NAMES = (*SCHEMA_NAMES, FRAME_TRANSFORMS)  # upstream when the folder has it, else generated
 SCHEMA_ENV = "MECA_FOXGLOVE_SCHEMAS"  # a folder holding SceneUpdate.json and Log.json
 FRAME_ID = "world"
+FRAME_KINDS = ("robot", "target")  # bodies with a frame of their own (obstacles are fixed in world)
 
 # foxglove.LogLevel (Log.json): UNKNOWN 0, DEBUG 1, INFO 2, WARNING 3, ERROR 4, FATAL 5.
 LOG_LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
@@ -217,6 +225,34 @@ def scene_update(
     return {"deletions": deletions, "entities": entities}
 
 
+def body_frame_id(b: MocapBody) -> str:
+    """The frame of a robot or target: `<kind>/<id>`, the id of its scene entity too."""
+    return f"{b.kind}/{b.id}"
+
+
+def frame_transforms(frame: MocapFrame, t_ns: int) -> dict[str, Any]:
+    """A foxglove.FrameTransforms with one transform `world` -> `<kind>/<id>` per robot and target of the
+    frame, at its position (z 0) and heading (rotation about z by yaw_rad, identity without one); t_ns: the
+    time stamp [ns], the scene's for the same frame."""
+    ts = timestamp(t_ns)
+    transforms = []
+    for b in frame.bodies:
+        if b.kind not in FRAME_KINDS:
+            continue
+        half = 0.5 * float(b.yaw_rad) if b.yaw_rad is not None else 0.0
+        x, y = b.position_m
+        transforms.append(
+            {
+                "timestamp": ts,
+                "parent_frame_id": FRAME_ID,
+                "child_frame_id": body_frame_id(b),
+                "translation": {"x": float(x), "y": float(y), "z": 0.0},
+                "rotation": {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)},
+            }
+        )
+    return {"transforms": transforms}
+
+
 # --- Schemas ------------------------------------------------------------------------------------------------
 
 
@@ -230,7 +266,7 @@ def schema_dir() -> Path | None:
 
 def upstream_schema_path(name: str) -> Path | None:
     """The upstream schema file of a well-known name (foxglove.SceneUpdate -> SceneUpdate.json), if present."""
-    if name not in SCHEMA_NAMES:
+    if name not in KNOWN_NAMES:
         raise KeyError(f"not a schema this module knows: {name!r}")
     folder = schema_dir()
     path = None if folder is None else folder / f"{name.removeprefix('foxglove.')}.json"
@@ -357,10 +393,33 @@ def _primitives() -> dict[str, dict[str, Any]]:
     }
 
 
+def frame_transform_schema() -> dict[str, Any]:
+    """foxglove.FrameTransform (one item of FrameTransforms) with the upstream structure."""
+    props = {
+        "timestamp": _time(),
+        "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": _xyz("foxglove.Vector3"),
+        "rotation": _xyz("foxglove.Quaternion", "xyzw"),
+    }
+    return _obj(
+        "foxglove.FrameTransform", props, description="A transform between two reference frames in 3D space"
+    )
+
+
 def generated_schema(name: str) -> dict[str, Any]:
-    """foxglove.SceneUpdate or foxglove.Log as a JSON Schema with the upstream structure (titles, types,
-    required fields, enum values), without the upstream descriptions: used when the upstream files are absent."""
+    """foxglove.SceneUpdate, foxglove.FrameTransforms or foxglove.Log as a JSON Schema with the upstream
+    structure (titles, types, required fields, enum values), without the upstream descriptions: used when the
+    upstream files are absent."""
     comment = "Generated by meca (ground/foxglove.py) after https://github.com/foxglove/foxglove-sdk"
+    if name == FRAME_TRANSFORMS:
+        props = {"transforms": _arr(frame_transform_schema(), "Array of transforms")}
+        return _obj(
+            FRAME_TRANSFORMS,
+            props,
+            description="An array of FrameTransform messages",
+            **{"$comment": comment},
+        )
     if name == LOG:
         props = {
             "timestamp": _time(),

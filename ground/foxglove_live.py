@@ -5,6 +5,8 @@ Channels (JSON encoding, jsonschema schemas):
     /scene          foxglove.SceneUpdate of the newest mocap frame, at most SCENE_RATE_HZ: the recorder's
                     topic, builder (ground.foxglove.scene_update) and schema bytes, so a live view and a
                     recorded flight open in the same layout
+    /tf             foxglove.FrameTransforms of the same frame, sent just before its scene: world -> each
+                    robot and target (ground.foxglove.frame_transforms, the recorder's topic and schema)
     /log            foxglove.Log of the station's mission events and robot health changes: the recorder's
                     topic and schema
     meca/<fleet>/mocap                  meca.MocapFrame: the newest frame, at most SCENE_RATE_HZ
@@ -24,7 +26,8 @@ The station only hands over references (`offer_frame` from the bridge thread, `u
 `log_event`; the zenoh callbacks of the fleet topics only store the newest payload): a thread of this class
 builds and sends the messages at PUBLISH_HZ, and builds none for a channel that no client subscribes to. A
 client that goes away, cleanly or not, is the SDK server's business: the thread and the other clients go on.
-The server binds 127.0.0.1 unless told otherwise.
+The server binds 127.0.0.1 unless told otherwise. `meca log replay --foxglove` (ground.replay_foxglove) feeds
+a view the same way from a flight log (`relay_fleet_topics`, `offer_raw` in place of the zenoh session).
 """
 
 from __future__ import annotations
@@ -40,10 +43,11 @@ from typing import Any
 import foxglove as fg
 
 from ground import foxglove
-from ground.recorder import LOG_TOPIC, SCENE_TOPIC
+from ground.recorder import LOG_TOPIC, SCENE_TOPIC, TF_TOPIC
 from ground.roster import RobotHealth
 from onboard import keys, protocol
 from onboard.clock import Clock
+from onboard.errors import ConfigError
 from onboard.protocol import MocapFrame
 
 DEFAULT_PORT = 8765
@@ -74,7 +78,7 @@ def fleet_topics(fleet: str, robot_ids: tuple[str, ...] | list[str]) -> tuple[st
 def topics(robot_ids: tuple[str, ...] | list[str], fleet: str | None = None) -> tuple[str, ...]:
     """Every topic a live view of these robots advertises (with `fleet`: the relayed fleet topics too)."""
     relayed = () if fleet is None else fleet_topics(fleet, robot_ids)
-    return (SCENE_TOPIC, LOG_TOPIC, *relayed, FLEET_TOPIC, *(robot_topic(r) for r in robot_ids))
+    return (SCENE_TOPIC, TF_TOPIC, LOG_TOPIC, *relayed, FLEET_TOPIC, *(robot_topic(r) for r in robot_ids))
 
 
 def wire_schema(name: str) -> bytes:
@@ -182,7 +186,8 @@ class LiveView:
 
     port 0 lets the OS choose (see `port` once started). radii_m: disc radius per body id or kind, as the
     recorder's. session: the station's zenoh session, whose fleet topics (`fleet_topics`) are relayed; None:
-    none are. Thread-safe hand-over: offer_frame, update and log_event may be called from any thread.
+    none are, unless relay_fleet_topics: then the caller hands their payloads over with `offer_raw` (a
+    replay). Thread-safe hand-over: offer_frame, offer_raw, update and log_event may be called from any thread.
     """
 
     def __init__(
@@ -195,6 +200,8 @@ class LiveView:
         radii_m: Mapping[str, float] | None = None,
         scene_rate_hz: float = SCENE_RATE_HZ,
         session: Any = None,
+        relay_fleet_topics: bool = False,
+        name: str | None = None,
     ) -> None:
         if not 0 < scene_rate_hz <= PUBLISH_HZ:
             raise ValueError(f"scene_rate_hz must be in (0, {PUBLISH_HZ:g}] Hz, got {scene_rate_hz}")
@@ -219,7 +226,9 @@ class LiveView:
         self._subscribers: list[Any] = []
         # newest payload per relayed topic: (bytes, receive time [ns]), replaced whole by the zenoh callbacks
         self._raw: dict[str, tuple[bytes, int]] = {}
-        self._raw_topics = fleet_topics(fleet, self.robot_ids) if session is not None else ()
+        relay = session is not None or relay_fleet_topics
+        self._raw_topics = fleet_topics(fleet, self.robot_ids) if relay else ()
+        self._name = name or f"meca ground {fleet}"
         self._mocap_topic = keys.mocap(fleet)
 
     @property
@@ -232,10 +241,13 @@ class LiveView:
         # Its own context, so the channels of another view or the SDK's globals stay apart; held here, since
         # the channels close when their context is garbage-collected.
         self._context = context = fg.Context()
-        self._server = fg.start_server(
-            name=f"meca ground {self.fleet}", host=self.host, port=self._port, context=context
+        self._server = fg.start_server(name=self._name, host=self.host, port=self._port, context=context)
+        well_known = (
+            (SCENE_TOPIC, foxglove.SCENE_UPDATE),
+            (TF_TOPIC, foxglove.FRAME_TRANSFORMS),
+            (LOG_TOPIC, foxglove.LOG),
         )
-        for topic, name in ((SCENE_TOPIC, foxglove.SCENE_UPDATE), (LOG_TOPIC, foxglove.LOG)):
+        for topic, name in well_known:
             self._channels[topic] = fg.Channel(
                 topic, schema=_recorder_schema(name), message_encoding="json", context=context
             )
@@ -285,6 +297,16 @@ class LiveView:
     def offer_frame(self, frame: MocapFrame) -> None:
         """The newest mocap frame (the bridge's callback): only stored."""
         self._frame = frame
+
+    def offer_raw(self, topic: str, payload: bytes, recv_ns: int) -> None:
+        """The newest payload of a relayed fleet topic and its receive time [ns], as the zenoh callback stores
+        it; ignored for a topic this view does not relay."""
+        if topic in self._raw_topics:
+            self._raw[topic] = (payload, int(recv_ns))
+
+    def subscribed(self) -> bool:
+        """Whether a client subscribes to any channel of this view now."""
+        return any(ch.has_sinks() for ch in list(self._channels.values()))
 
     def update(
         self,
@@ -338,6 +360,9 @@ class LiveView:
         scene = channels.get(SCENE_TOPIC)
         if frame is not None and frame is not last_frame and now >= next_scene_ns and scene is not None:
             last_frame, next_scene_ns = frame, now + self._scene_period_ns
+            tf = channels.get(TF_TOPIC)
+            if tf is not None and tf.has_sinks():  # the frames first: the scene's bodies are drawn in them
+                tf.log(foxglove.frame_transforms(frame, frame.t_ns), log_time=now)
             if scene.has_sinks():
                 msg = foxglove.scene_update(frame, dict(groups) or None, rho, frame.t_ns, self._radii_m)
                 scene.log(msg, log_time=now)
@@ -387,6 +412,16 @@ class LiveView:
             ch.log(payload, log_time=recv_ns)
 
 
+def start_view(live: LiveView, option: str = "--foxglove") -> None:
+    """Start `live`; a port that is taken, or a host that is not an address of this machine, is a
+    ConfigError naming the option and host:port (one line, exit code 2 from the CLI)."""
+    try:
+        live.start()
+    except RuntimeError as exc:
+        live.close()
+        raise ConfigError(f"{option}: cannot listen on {live.host}:{live._port}: {exc}") from None
+
+
 # --- The layout (deploy/foxglove/layout.json) -----------------------------------------------------------------
 
 
@@ -422,6 +457,11 @@ def layout(fleet: str, robot_ids: tuple[str, ...] | list[str]) -> dict[str, Any]
                 "grid": fl.BaseRendererGridLayerSettings(layer_id="foxglove.Grid", frame_id=foxglove.FRAME_ID)
             },
             topics={SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)},
+            # the 3D panel reads every FrameTransforms topic (/tf) by itself: small axes at each body, no labels
+            # (the scene's texts name them)
+            scene=fl.BaseRendererSceneSettings(
+                transforms=fl.BaseRendererTransforms(show_label=False, axis_size=0.08)
+            ),
             follow_tf=foxglove.FRAME_ID,
         ),
     )

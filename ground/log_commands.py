@@ -28,6 +28,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is in [0, 65535], got {text}")
+    return value
+
+
 def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.HelpFormatter]) -> None:
     from onboard.commands import (
         DEFAULT_FLEET,
@@ -142,13 +152,21 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
             "past flight. Default topics: mocap, status, mission_state (add cmd, mocap_raw, truth with\n"
             "--topics). Time stamps are moved to the replay time unless --keep-times. Signed mission commands\n"
             "are never replayed. Refuses to publish onto a fleet whose robots or plant are alive (they would\n"
-            "act on old data) unless --force: use --as-fleet to publish under another fleet id."
+            "act on old data) unless --force: use --as-fleet to publish under another fleet id.\n"
+            "\n"
+            "--foxglove [PORT] serves the flight to Foxglove instead, over the live view's WebSocket server\n"
+            "(`meca ground --foxglove`: the same channels and schemas, /scene and /tf rebuilt from the mocap\n"
+            "frames) on ws://127.0.0.1:PORT (8765), at the recorded pace scaled by --rate, no zenoh. It starts\n"
+            "when the first client subscribes (--no-wait: at once) and ends after the last message; open\n"
+            "deploy/foxglove/layout.json. A port that is taken: one line naming it, exit code 2."
         ),
         epilog=(
             "Examples:\n"
             "  meca log replay flight.mcap --rate 2\n"
             "  meca log replay flight.mcap --as-fleet replay --zenoh deploy/zenoh/peer-loopback.json5\n"
-            "  meca log replay flight.mcap --topics mocap,status,mission_state,cmd --start 10 --end 40"
+            "  meca log replay flight.mcap --topics mocap,status,mission_state,cmd --start 10 --end 40\n"
+            "  meca log replay flight.mcap --foxglove            # then open ws://127.0.0.1:8765 in Foxglove\n"
+            "  meca log replay flight.mcap --foxglove 9000 --rate 0.5 --no-wait"
         ),
         formatter_class=formatter_class,
     )
@@ -178,6 +196,25 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
     replay.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     replay.add_argument("--end", type=float, metavar="S", help="stop S seconds into the log")
     replay.add_argument("--force", action="store_true", help="replay even onto a fleet with live robots")
+    replay.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=8765,  # ground.foxglove_live.DEFAULT_PORT (this module imports only the standard library)
+        type=_port,
+        metavar="PORT",
+        help="serve the flight to Foxglove on ws://HOST:PORT (default port 8765) instead of onto zenoh",
+    )
+    replay.add_argument(
+        "--foxglove-host",
+        default="127.0.0.1",
+        metavar="HOST",
+        help="address the --foxglove server binds (default: %(default)s; 0.0.0.0 for every interface)",
+    )
+    replay.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="with --foxglove: start at once instead of when the first client subscribes",
+    )
     replay.set_defaults(func=_replay)
 
     export = log_sub.add_parser(
@@ -362,6 +399,8 @@ def _replay(args: argparse.Namespace) -> int:
     from onboard.clock import clock_from_env
     from onboard.zsession import open_session
 
+    if args.foxglove is not None:
+        return _replay_foxglove(args)
     topics = tuple(t.strip() for t in args.topics.split(",") if t.strip())
     options = ReplayOptions(
         rate=args.rate,
@@ -385,6 +424,60 @@ def _replay(args: argparse.Namespace) -> int:
     sent = ", ".join(f"{k} {n}" for k, n in sorted(stats.sent.items())) or "nothing"
     print(
         f"sent {stats.total} messages onto fleet {stats.fleet or '?'} in {stats.duration_s:.2f} s ({sent}); "
+        f"latest {stats.max_late_ms:.1f} ms behind schedule"
+        + (f"; {stats.skipped} undecodable skipped" if stats.skipped else "")
+    )
+    return 0
+
+
+def _replay_foxglove(args: argparse.Namespace) -> int:
+    import threading
+
+    from ground.replay import ReplayOptions
+    from ground.replay_foxglove import serve_replay, stop_on_signals
+    from onboard.clock import clock_from_env
+    from onboard.errors import ConfigError
+
+    zenoh_only = [
+        flag
+        for flag, given in (
+            ("--as-fleet", args.as_fleet is not None),
+            ("--zenoh", args.zenoh is not None),
+            ("--force", args.force),
+            ("--topics", args.topics != "mocap,status,mission_state"),
+        )
+        if given
+    ]
+    if zenoh_only:
+        raise ConfigError(
+            f"{', '.join(zenoh_only)}: zenoh replay options; --foxglove serves the live view's channels"
+        )
+    options = ReplayOptions(rate=args.rate, restamp=not args.keep_times, start_s=args.start, end_s=args.end)
+    stop = threading.Event()
+
+    def listening(url: str) -> None:
+        wait = "now" if args.no_wait else "when a client subscribes"
+        print(
+            f"foxglove: {url} (open it in Foxglove); replaying {args.flight} at {args.rate:g}x {wait}",
+            flush=True,
+        )
+
+    with stop_on_signals(stop):
+        stats = serve_replay(
+            args.flight,
+            options,
+            port=args.foxglove,
+            host=args.foxglove_host,
+            clock=clock_from_env(),
+            stop=stop,
+            wait_for_client=not args.no_wait,
+            on_listening=listening,
+        )
+    for w in stats.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    sent = ", ".join(f"{k} {n}" for k, n in sorted(stats.sent.items())) or "nothing"
+    print(
+        f"served {stats.total} messages of fleet {stats.fleet} in {stats.duration_s:.2f} s ({sent}); "
         f"latest {stats.max_late_ms:.1f} ms behind schedule"
         + (f"; {stats.skipped} undecodable skipped" if stats.skipped else "")
     )

@@ -11,7 +11,9 @@ File layout written by FlightRecorder (MCAP, chunked, zstd):
         {"meca.rejected": "true"}: payloads on a known key that failed strict decoding, kept raw.
     other keys under meca/<fleet>/**: json without a schema (or octet-stream when not JSON).
     `meca/<fleet>/alive`: meca.AliveEvent, one per liveliness token put or delete under alive/**.
-    `/scene`: foxglove.SceneUpdate at scene_rate_hz from the mocap frames; `/log`: foxglove.Log.
+    `/scene`: foxglove.SceneUpdate at scene_rate_hz from the mocap frames, each after a foxglove.FrameTransforms
+        of the same frame on `/tf` (world -> each robot and target, ground.foxglove.frame_transforms);
+        `/log`: foxglove.Log.
     metadata: what the caller passes (mission, fleet, model, software), `recorder` at the start and
     `recorder_end` just before the summary.
 
@@ -53,6 +55,7 @@ if TYPE_CHECKING:
     from onboard.config import FleetConfig, MissionConfig
 
 SCENE_TOPIC = "/scene"
+TF_TOPIC = "/tf"
 LOG_TOPIC = "/log"
 LOGGER_NAME = "meca.recorder"
 JSON_ENCODING = "json"
@@ -160,7 +163,7 @@ class FlightRecorder:
         self._file: io.BufferedWriter | None = None
         self._writer: Writer | None = None
         self._start_ns = 0
-        self._log_channel = self._scene_channel = self._alive_channel = 0
+        self._log_channel = self._scene_channel = self._tf_channel = self._alive_channel = 0
         self._json_schemas: dict[str, int] = {}
 
     # --- Public API ---------------------------------------------------------------------------------------
@@ -316,6 +319,7 @@ class FlightRecorder:
                 "flush_interval_s": f"{self.flush_interval_s:g}",
                 "scene_rate_hz": f"{self.scene_rate_hz:g}",
                 "scene_topic": SCENE_TOPIC,
+                "tf_topic": TF_TOPIC,
                 "log_topic": LOG_TOPIC,
                 "host": platform.node(),
             },
@@ -326,6 +330,10 @@ class FlightRecorder:
         if self._scene_period_ns:
             scene_schema = self._schema(foxglove.SCENE_UPDATE, foxglove.schema_text(foxglove.SCENE_UPDATE))
             self._scene_channel = writer.register_channel(SCENE_TOPIC, JSON_ENCODING, scene_schema)
+            tf_schema = self._schema(
+                foxglove.FRAME_TRANSFORMS, foxglove.schema_text(foxglove.FRAME_TRANSFORMS)
+            )
+            self._tf_channel = writer.register_channel(TF_TOPIC, JSON_ENCODING, tf_schema)
         self._flush()  # the header and metadata are on disk before the first message
 
     def _schema(self, name: str, data: bytes) -> int:
@@ -465,6 +473,8 @@ class FlightRecorder:
         nxt += period
         self._next_scene_ns = nxt if nxt > frame.t_ns else frame.t_ns + period
         groups, rho = self._annotation
+        tf = _dumps(foxglove.frame_transforms(frame, frame.t_ns))
+        self._write(self._tf_channel, TF_TOPIC, recv, tf, frame.t_ns, 0)  # before the scene that uses it
         data = _dumps(foxglove.scene_update(frame, groups, rho, frame.t_ns, self._radii_m))
         self._write(self._scene_channel, SCENE_TOPIC, recv, data, frame.t_ns, 0)
 

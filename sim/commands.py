@@ -343,7 +343,8 @@ def _register_plant(sim_sub, fmt) -> None:
     p.add_argument(
         "--positions",
         metavar="FILE",
-        help="YAML/JSON {id: [x, y]} start positions [m]; the others spawn at random from --seed",
+        help="YAML/JSON {id: [x, y] or [x, y, yaw]} start positions [m] and headings [rad, about world z; "
+        "default 0]; the others spawn at random from --seed",
     )
     p.add_argument("--motor-tau-s", type=_pos_float, default=0.05, help="motor lag time constant [s]")
     p.add_argument(
@@ -425,6 +426,9 @@ def register_bench(bench_sub, fmt) -> None:
     pb.add_argument("--seconds", type=_pos_float, default=1.0, help="simulated seconds timed per count")
     pb.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     pb.set_defaults(func=_bench_plant)
+    from sim.bench_pettingzoo import register_bench as register_pettingzoo  # stdlib at its top, like this one
+
+    register_pettingzoo(bench_sub, fmt)
 
 
 def _eval(args) -> int:

@@ -23,8 +23,9 @@ import pettingzoo
 from gymnasium import logger, spaces
 
 from onboard.observation import observation_shapes
-from onboard.spec import DT_S, N_ACTIONS, OBS_KEYS, T_MAX_STEPS
+from onboard.spec import B_MIN, DT_S, N_ACTIONS, OBS_KEYS, T_MAX_STEPS
 from onboard.targets import DEFAULT_TARGETS, TargetDynamics
+from sim.task import Assigner
 from sim.vecenv import VecEnv
 from sim.world import WorldState
 
@@ -52,7 +53,10 @@ class MecaParallelEnv(pettingzoo.ParallelEnv):
     (onboard.targets); max_cycles: the time limit [steps], the task's T_MAX_STEPS by default; pads: the
     observation's slot counts (R, K, L), None for VecEnv's default (N - 1, K, L); success_criterion: "paper" or
     "strict", the one that terminates an episode. reset(seed=s) starts a fresh random stream from s; reset()
-    without a seed continues the current one (a random one before the first seed).
+    without a seed continues the current one (a random one before the first seed). reset(options={"layout":
+    L}) starts the episode at rest from the positions [m] of L, any object with `robot_pos` (N, 2),
+    `target_pos` (K, 2) and `obstacle_pos` (L, 2) (e.g. one episode of a VecEnv's world, so that an episode of
+    `meca eval` can be replayed step for step through this wrapper: sim.bench_pettingzoo).
     """
 
     metadata = {
@@ -91,6 +95,7 @@ class MecaParallelEnv(pettingzoo.ParallelEnv):
             success_criterion=success_criterion,
         )
         self._env = VecEnv(seed=None, t_max=self.max_cycles, **self._kwargs)
+        self._assigner = Assigner(n_robots, n_targets, B_MIN)
         self.pads = self._env.pads
         self.possible_agents = [f"r{i + 1}" for i in range(n_robots)]
         self.agents: list[str] = []
@@ -145,6 +150,9 @@ class MecaParallelEnv(pettingzoo.ParallelEnv):
         # parallel_api_test (and users) may change max_cycles between episodes.
         self._env.t_max = self.max_cycles
         obs = self._env.reset()
+        layout = (options or {}).get("layout")
+        if layout is not None:
+            obs = self._place(layout)
         self.agents = list(self.possible_agents)
         self._world = self._env.world
         self._state = self._env.state()[0]
@@ -154,6 +162,24 @@ class MecaParallelEnv(pettingzoo.ParallelEnv):
         groups = self._groups = self._env.groups[0].copy()
         infos = {agent: {"group": int(groups[i])} for i, agent in enumerate(self.possible_agents)}
         return self._split(obs), infos
+
+    def _place(self, layout: Any) -> dict[str, np.ndarray]:
+        """Move the freshly reset episode's bodies to `layout` (velocities stay 0); its first observations."""
+        w = self._env.world
+        for name, n in (
+            ("robot_pos", self.n_robots),
+            ("target_pos", self.n_targets),
+            ("obstacle_pos", self.n_obstacles),
+        ):
+            pos = np.asarray(getattr(layout, name, None), dtype=np.float64)
+            if pos.shape != (n, 2) or not np.isfinite(pos).all():
+                raise ValueError(
+                    f"reset layout: {name} must be {n} finite (x, y) positions, got shape {pos.shape}"
+                )
+            getattr(w, name)[0] = pos  # the world arrays are views of the env's buffers
+        # the assignment of the new positions, as the env computes it at reset (sim.task.Assigner is stateless)
+        self._env.groups[0] = self._assigner(w.robot_pos[:1], w.target_pos[:1])[0]
+        return self._env.observations()
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         """Advance one step of DT_S; actions: one int in [0, 5) for every agent in `agents`.

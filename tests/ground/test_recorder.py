@@ -33,6 +33,7 @@ from ground.recorder import (
     LOG_TOPIC,
     RAW_ENCODING,
     SCENE_TOPIC,
+    TF_TOPIC,
     FlightRecorder,
     RecorderError,
     body_radii,
@@ -263,7 +264,7 @@ def test_ten_robots_status_and_mocap_at_100_hz_for_60_s_are_all_recorded_and_val
     msgs, meta, summary = read_mcap(path)
     in_file = Counter(m.topic for m in msgs)
     assert {k: in_file[k] for k in counts} == counts
-    assert set(in_file) == {*counts, alive, SCENE_TOPIC, LOG_TOPIC}
+    assert set(in_file) == {*counts, alive, SCENE_TOPIC, TF_TOPIC, LOG_TOPIC}
     assert rec.stats()["dropped"] == rec.stats()["rejected"] == 0
     assert summary.statistics.message_count == len(msgs)
 

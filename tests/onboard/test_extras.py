@@ -22,7 +22,7 @@ from onboard.extras import EXTRA_OF_MODULE, extra_for, install_command, missing_
 
 ROOT = Path(__file__).resolve().parents[2]
 # What `pip install '.[onboard]'` leaves out (mcap brings zstandard and lz4).
-BLOCKED = ("scipy", "pymunk", "mcap", "zstandard", "lz4", "matplotlib", "rich", "torch", "onnx")
+BLOCKED = ("scipy", "pymunk", "mcap", "zstandard", "lz4", "matplotlib", "rich", "torch", "onnx", "pettingzoo", "gymnasium")
 
 SITECUSTOMIZE = textwrap.dedent(
     f"""\
@@ -63,6 +63,7 @@ NEEDS_EXTRA = [
     (("bench", "actor"), (), "train"),
     (("bench", "recorder"), (), "ground"),
     (("bench", "review"), (), "ground"),
+    (("bench", "pettingzoo"), ("--episodes", "1"), "marl"),
 ]
 CALIBRATE_ONE_PRESET = ("--out", "{tmp}/calibrate", "--rules", "vertex", "--forces", "2", "--limits", "axis")
 CALIBRATE_ONE_PRESET += ("--sensing", "0", "--episodes", "1", "--seeds", "1")
@@ -86,6 +87,10 @@ ONBOARD_ONLY = {
     ("mission", "stop"),
     ("mission", "estop"),
     ("mission", "status"),
+    ("models", "sign"),
+    ("models", "serve"),
+    ("models", "switch"),
+    ("base",),
 }
 LINE = re.compile(
     r"meca (?P<command>[a-z ]+): needs the (?:'[a-z]+' extra|.+ extras) \((?P<modules>[a-z0-9_, ]+) (?:is|are) "
