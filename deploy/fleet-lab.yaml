@@ -32,6 +32,16 @@ robot_types:
     radius_m: 0.05
     max_speed_mps: 1.0
     max_accel_mps2: 8.0
+    # The base `meca base --driver serial` drives (left out: these defaults). Wheel i at wheel_angles_deg[i]
+    # around the centre (from the body's x axis, counter-clockwise; 3 or 4 wheels), centre_distance_m from
+    # it, rolling tangentially; wheel speeds capped at max_wheel_speed_radps; the wheel controller on port.
+    base:
+      wheel_angles_deg: [90, 210, 330]
+      wheel_radius_m: 0.02
+      centre_distance_m: 0.04
+      max_wheel_speed_radps: 60
+      port: /dev/ttyUSB0
+      baud: 115200
   # A slower base, as an example of a second type.
   omni_base_slow:
     radius_m: 0.06

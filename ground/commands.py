@@ -146,7 +146,9 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
         "start": (
             "start a mission: agents leave IDLE (a running `meca ground` then sends the heartbeat)",
             "Send a signed start once the mission topic has subscribers, then wait until every live robot\n"
-            "reports ARMED, RUNNING or HOLD.",
+            "reports ARMED, RUNNING or HOLD. Refused (nothing sent, one line naming the robots, exit code 1)\n"
+            "when a live robot reports another model than the mission's `model` (its sha256: the file's, or\n"
+            "its entry's in the manifest beside it), or none.",
         ),
         "stop": (
             "stop the running mission: agents report STOPPED",

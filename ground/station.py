@@ -7,6 +7,8 @@
                     of other senders, MissionControl.tick (heartbeat, readiness, success, timeout,
                     MissionState on keys.mission_state), the view (rich live table at 2 Hz, or one line
                     per change with --no-view), the recorder's annotation and events
+    model server    when the mission's model folder has a manifest.yaml: its models by sha256
+                    (ground.model_server), for agents told to switch models
     recorder        optional (--record DIR): ground.recorder.FlightRecorder on meca/<fleet>/**
     foxglove        optional (--foxglove [PORT]): ground.foxglove_live.LiveView, a WebSocket server with the
                     recorder's scene and log channels and per-robot plot channels, fed from its own thread
@@ -34,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+from ground.arm_check import ModelRoster, expected_model, refusal
 from ground.bridge import (
     MocapBridge,
     MocapSource,
@@ -72,14 +75,18 @@ ROBOT_CONFIRM = {
 
 
 def mission_publisher(session: zenoh.Session, fleet: str) -> Any:
-    """The publisher of signed mission commands: reliable, blocking on congestion, top priority, express
-    (not batched), so an e-stop is neither dropped nor queued behind mocap."""
+    """The publisher of signed mission commands: reliable, top priority, express (not batched), so an e-stop
+    is not queued behind mocap; dropped, not blocking, on congestion. The router forwards one publication to
+    every robot: a blocking one waits for the slowest link, so one robot whose cable is cut would stall every
+    robot's heartbeat and mocap for up to zenoh's wait_before_close (5 s), and the whole fleet would hold
+    (tests/sim/test_multihost_netns.py cuts one). Heartbeats come every period and stop and estop are re-sent,
+    so a copy dropped on a congested link is followed by the next."""
     import zenoh
 
     return session.declare_publisher(
         keys.mission(fleet),
         reliability=zenoh.Reliability.RELIABLE,
-        congestion_control=zenoh.CongestionControl.BLOCK,
+        congestion_control=zenoh.CongestionControl.DROP,
         priority=zenoh.Priority.REAL_TIME,
         express=True,
     )
@@ -257,6 +264,13 @@ class GroundStation:
                 stack.callback(self.foxglove.close)
             token = session.liveliness().declare_token(keys.alive(fleet, GROUND_ROLE, STATION_ID))
             stack.callback(token.undeclare)
+            manifest = self.mission_cfg.model.parent / "manifest.yaml"
+            if manifest.is_file():  # the fleet's models, by sha256, for agents told to switch
+                from ground.model_server import ModelServer
+
+                server = ModelServer(session, fleet, manifest, lambda m: self._on_event("info", m, False))
+                stack.callback(server.close)
+                self._on_event("info", f"serving {len(server.models)} model(s) of {manifest}", False)
             mocap_pub = session.declare_publisher(
                 keys.mocap(fleet), congestion_control=zenoh.CongestionControl.DROP, express=True
             )
@@ -408,6 +422,7 @@ class FleetReport:
     sent: int = 0
     not_confirmed: tuple[str, ...] = ()
     lost: tuple[str, ...] = ()
+    refused: str = ""  # why a start was not sent (ground.arm_check), "" when it was
 
     def to_json(self) -> dict:
         m = self.mission
@@ -439,6 +454,7 @@ class FleetReport:
             "sent": self.sent,
             "not_confirmed": list(self.not_confirmed),
             "lost": list(self.lost),
+            "refused": self.refused,
         }
 
 
@@ -485,13 +501,18 @@ def operator_command(
     while this new session is still connecting; start goes out once, after the mission topic has a
     subscriber and the robots have been heard (or gather_s passed); stop is re-sent like estop.
 
+    start is refused (exit code 1, one line naming the robots) when a robot that is not lost reports a model
+    other than the mission's, or none yet (ground.arm_check); nothing is sent then.
+
     Only statuses with a valid MAC under their robot's key confirm (`status_verifier` with the fleet key:
     `status_key` True means `key` is it; an e-stop signed with the e-stop-only key passes the fleet key here,
     or None without one, and then no confirmation can be authenticated and the exit code is 1).
     """
     out = out or sys.stdout
     robot_ids = tuple(r.id for r in fleet.enabled_robots)
-    roster = Roster(robot_ids, clock)
+    roster = ModelRoster(robot_ids, clock)
+    expected = expected_model(mission) if kind == "start" and mission is not None else None
+    refused = ""
     session = zs.session
     verifier = status_verifier(fleet, key if status_key is True else status_key or None, clock)
     watch = FleetWatch(session, fleet.fleet, roster, clock, mission_state=True, verifier=verifier)
@@ -524,6 +545,7 @@ def operator_command(
                     may_send = True  # at once: no waiting for discovery
                 else:
                     heard = heard_all and (kind == "start" or watch.mission_state is not None)
+                    heard = heard and (kind != "start" or roster.reported(snap))  # models known
                     may_send = pub.matching_status.matching and (heard or elapsed_s >= gather_s)
                 if may_send:
                     first_send_ns = now
@@ -532,7 +554,10 @@ def operator_command(
                     mission_id = mission_id or new_mission_id(fleet.fleet, now)
             if first_send_ns is not None and now >= next_send_ns:
                 if kind == "start" and sent == 0:
-                    assert mission is not None
+                    assert mission is not None and expected is not None
+                    refused = refusal(roster.models, snap, expected)
+                    if refused:
+                        break
                     params = {"time_limit_s": mission.time_limit_s, "success": mission.success}
                     pub.put(signer.sign("start", mission_id, params))
                     sent += 1
@@ -561,6 +586,10 @@ def operator_command(
     print(format_report(report), file=out)
     if kind == "status":
         return 0, report
+    if refused:
+        report.refused = refused
+        print(f"start: refused to arm: {refused}", file=out)
+        return 1, report
     want = "/".join(ROBOT_CONFIRM[kind])
     if sent == 0:
         print(f"{kind}: not sent (nothing subscribes to {keys.mission(fleet.fleet)})", file=out)

@@ -7,6 +7,7 @@ Data path of each policy tick (10 Hz, the training step dt = 0.1 s, on the run's
       -> ONNX actor (`onboard.model.PolicyModel`, one intra-op thread, session made once) -> discrete action
       -> velocity setpoint by the training dynamics (`onboard.spec.velocity_setpoint`)
       -> safety layer (`onboard.safety`)
+    -> in the robot's command_frame (`onboard.heading`: a body-frame robot's setpoint rotated by its heading)
     -> RobotCommand on meca/<fleet>/robot/<id>/cmd
 
 Commands go out at the policy rate, 10 Hz, in every state: the policy's setpoint in RUNNING (mode run), zero
@@ -32,11 +33,12 @@ verifying; they never call zenoh):
   heartbeats included, refreshes the heartbeat watchdog.
 
 Watchdogs (checked every tick; a failed check moves RUNNING to HOLD in that tick, and HOLD back to RUNNING
-when all pass again, unless the mission was stopped meanwhile). The two time limits are also deadlines: the
-loop wakes when the newest frame or heartbeat is about to expire and, in RUNNING, holds at once (a zero
-command and a status go out) rather than at the next tick; and a payload that arrives longer than the limit
-after the one before holds too (the callback notes the gap), so a gap in the mocap just longer than the limit
-is never missed, whether it falls between two ticks or the loop wakes late:
+when all pass again, unless the mission was stopped meanwhile or the link lost: no mocap and no mission
+command for heartbeat.timeout_s latches HOLD until a new start, `onboard.link_watch`). The two time limits
+are also deadlines: the loop wakes when the newest frame or heartbeat is about to expire and, in RUNNING,
+holds at once (a zero command and a status go out) rather than at the next tick; and a payload that arrives
+longer than the limit after the one before holds too (the callback notes the gap), so a gap in the mocap just
+longer than the limit is never missed, whether it falls between two ticks or the loop wakes late:
 - mocap age > `spec.STALE_FRAME_PERIODS` (3) policy periods; the age is max(now - frame t_ns, now - receive
   time), so a skewed clock on either side reads as stale rather than fresh;
 - implausible mocap (`onboard.mocap_check`): a second source, a seq going backwards, a frame dated more than
@@ -80,8 +82,11 @@ from onboard.config import (
 from onboard.controller import Controller, WorldView
 from onboard.errors import ConfigError, ProtocolError
 from onboard.frame_reader import FrameReader, VelocityEstimator
+from onboard.heading import HeadingGuard
+from onboard.link_watch import LinkLatch
 from onboard.mocap_check import JUMP_SPEED_FACTOR, CheckLimits, MocapCheck
 from onboard.model import PolicyModel
+from onboard.model_fetch import ModelSwitcher
 from onboard.protocol import AuthError, MissionCommand, MissionVerifier, MocapFrame, RobotCommand, RobotStatus
 from onboard.robot_auth import RobotKeys
 from onboard.zsession import ZenohSession, load_config
@@ -101,6 +106,7 @@ class AgentOptions:
     mission_path: Path
     model_path: Path | None = None  # the mission's `model`
     manifest_path: Path | None = None  # manifest.yaml in the folder of the mission's model
+    model_dir: Path | None = None  # switched models (onboard.model_fetch): default_model_dir(fleet, robot)
     zenoh_path: Path | None = None  # the robot's zenoh config in the fleet file
     time_scale: float | None = None  # MECA_TIME_SCALE, else 1 (real time)
     epoch_ns: int | None = None  # MECA_EPOCH_NS, else now (only for a scaled clock)
@@ -236,7 +242,9 @@ class Agent:
         )
         model_path = options.model_path or self.mission.model
         manifest = options.manifest_path or self.mission.model.parent / "manifest.yaml"
-        self.model = PolicyModel(model_path, manifest)
+        # a model switched to over zenoh (onboard.model_fetch) runs instead of the mission's, unless --model
+        self.models = ModelSwitcher(self.fleet.fleet, self.robot.id, key, options.model_dir, self.clock)
+        self.model = self.models.initial(model_path, manifest, explicit=options.model_path is not None)
         self.model_pads = self.model.pads
         zenoh_path = options.zenoh_path or self.robot.zenoh
         self.zenoh_path = zenoh_path
@@ -254,10 +262,12 @@ class Agent:
             self.model, self.mission, self.robot, self.clock.now_ns, tick_on_frame=options.tick_on_frame
         )
         self.reader = FrameReader(self.robot, self.fleet, self.mission)
+        self.heading = HeadingGuard(self.robot.command_frame, lambda line: _log(self.robot.id, line))
         self.machine = state.StateMachine()
         self.period_ns = round(self.mission.policy_period_s * 1e9)
         self.stale_ns = spec.STALE_FRAME_PERIODS * self.period_ns
         self.heartbeat_timeout_ns = round(self.mission.heartbeat.timeout_s * 1e9)
+        self.link = LinkLatch(self.heartbeat_timeout_ns, lambda line: _log(self.robot.id, line))
         self.status_period_ns = round(options.status_period_s * 1e9)
         # Implausible mocap holds the robot (onboard.mocap_check): a second source while the first is fresh,
         # a seq going back, a frame dated ahead of this clock, a body faster than JUMP_SPEED_FACTOR times the
@@ -403,6 +413,7 @@ class Agent:
                 )
                 session.declare_subscriber(keys.mocap(fleet), self._on_mocap)
                 session.declare_subscriber(keys.mission(fleet), self._on_mission)
+                self.models.start(session, self.wake)  # model switch orders; fetches on its own thread
                 # Declared last: a peer that sees the token knows the subscriptions are in place.
                 token = session.liveliness().declare_token(keys.alive(fleet, ALIVE_ROLE, rid))
                 _log(
@@ -481,6 +492,18 @@ class Agent:
             )
             self._logged_rejects = rejected
         self._log_malformed()
+        model = self.models.poll(self.machine.state, self.model)  # never while a mission is active
+        if model is not None:
+            self._use_model(model)
+
+    def _use_model(self, model: PolicyModel) -> None:
+        """Run `model` from the next tick on (checked by onboard.model_fetch), and say so in a status."""
+        self.model, self.model_pads = model, model.pads
+        self._inference = LatencyWindow(self.options.latency_window)  # the new model's latencies only
+        tick = self.options.tick_on_frame
+        self.controller = Controller.from_config(model, self.mission, self.robot, self.clock.now_ns, tick)
+        self.controller.warm_up()
+        self._publish_status(self.clock.now_ns())
 
     def _log_malformed(self) -> None:
         """One line for the malformed payloads since the last one, by topic, with the last error of each, at
@@ -609,7 +632,10 @@ class Agent:
         view, why = None, ""
         if item is not None:
             view, why = self.reader.read(item[0], self._frame_velocities)
+            view, why = self.heading.admit(view, why, self.reader.find_ego(item[0]))  # body frame: a yaw
         ready, reason = self._watchdog(now, self._mocap_age_ns(now, item), view, why)
+        heard = (self._last_heartbeat_ns, None if item is None else item[1])
+        ready, reason = self.link.check(self.machine.state, now, *heard, ready, reason)  # onboard.link_watch
         self._transitioned(self.machine.tick(ready, reason), now)
         if self.machine.state == state.RUNNING and view is not None:
             self._send_policy(view, item[0].t_ns)
@@ -620,11 +646,14 @@ class Agent:
         step = self.controller.step(view, frame_t_ns)
         self._inference.add(step.inference_us)
         now, action = step.t_ns, step.action
-        self._publish_cmd(RobotCommand(self._cmd_seq, now, self.robot.id, action, step.velocity_mps, "run"))
+        v = self.heading.velocity(step.velocity_mps)  # after the safety layer, which works in the world frame
+        cmd = RobotCommand(self._cmd_seq, now, self.robot.id, action, v, "run", frame=self.heading.frame)
+        self._publish_cmd(cmd)
 
     def _send_zero(self, now: int, mode: str) -> None:
         self.controller.hold(now)
-        self._publish_cmd(RobotCommand(self._cmd_seq, now, self.robot.id, 0, (0.0, 0.0), mode))
+        zero = RobotCommand(self._cmd_seq, now, self.robot.id, 0, (0.0, 0.0), mode, frame=self.heading.frame)
+        self._publish_cmd(zero)
 
     def _publish_cmd(self, cmd: RobotCommand) -> None:
         assert self._cmd_pub is not None

@@ -18,12 +18,14 @@ from onboard.extras import extra_for, missing_extra_message, missing_for_childre
 # Modules that contribute subcommands, in the order they appear in `meca --help`.
 COMMAND_MODULES = (
     "onboard.commands",
+    "onboard.base.commands",
     "onboard.init_lab",
     "onboard.fleet_keys",
     "sim.commands",
     "sim.study_commands",
     "training.commands",
     "ground.commands",
+    "ground.model_commands",
     "ground.log_commands",
 )
 

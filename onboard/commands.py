@@ -171,7 +171,10 @@ def _register_onboard(sub: argparse._SubParsersAction, formatter_class: type[arg
             "unless RUNNING; status at 5 Hz; liveliness token meca/<fleet>/alive/robot/<id>.\n"
             "Watchdogs: mocap older than 3 policy periods, own body lost, or no mission heartbeat -> HOLD.\n"
             "E-stop is latched until the agent is restarted. A missing model, a sha256 not in the manifest or\n"
-            "model metadata that does not match this code: one line and exit code 2."
+            "model metadata that does not match this code: one line and exit code 2.\n"
+            "A signed model switch order (`meca models switch`) is obeyed only with no mission active (IDLE,\n"
+            "STOPPED, ESTOP): the model is fetched from a model server, checked (sha256, the fleet key's\n"
+            "signature of its manifest entry, metadata) and kept in --model-dir; a refusal is one log line."
         ),
         epilog=(
             "Examples:\n"
@@ -186,6 +189,13 @@ def _register_onboard(sub: argparse._SubParsersAction, formatter_class: type[arg
     _add_model_args(agent)
     agent.add_argument(
         "--zenoh", metavar="CONFIG", help="zenoh session config (default: the robot's in the fleet file)"
+    )
+    agent.add_argument(
+        "--model-dir",
+        metavar="DIR",
+        help="robot-local folder of models switched to over zenoh (`meca models switch`); its current one\n"
+        "runs instead of the mission's model unless --model is given (default: $STATE_DIRECTORY/models/\n"
+        "<fleet>/<robot> under systemd, else $XDG_STATE_HOME or ~/.local/state, then meca/models/<fleet>/<robot>)",
     )
     agent.add_argument(
         "--time-scale",
@@ -225,6 +235,7 @@ def _onboard(args: argparse.Namespace) -> int:
             mission_path=Path(args.mission),
             model_path=path(args.model),
             manifest_path=path(args.manifest),
+            model_dir=path(args.model_dir),
             zenoh_path=path(args.zenoh),
             time_scale=args.time_scale,
             epoch_ns=args.epoch_ns,

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
+import math
 import os
 import re
 from collections.abc import Callable
@@ -32,6 +34,7 @@ from onboard.config_schema import (
     ListOf,
     MapOf,
     Num,
+    OneOf,
     Record,
     Section,
     Str,
@@ -223,6 +226,49 @@ def load_mission(path: str | os.PathLike[str]) -> MissionConfig:
 # --- Fleet --------------------------------------------------------------------------------------------------
 
 
+# Baud rates a serial base link may use (each has a termios constant B<rate> on Linux).
+BAUD_RATES = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+
+
+@dataclass(frozen=True)
+class BaseConfig:
+    """A robot type's omnidirectional base (`base:` under robot_types; `meca base --driver serial`): 3 or 4
+    omni wheels, wheel i at wheel_angles_deg[i] [deg] around the centre (from the body's x axis,
+    counter-clockwise), centre_distance_m [m] from it, rolling tangentially (positive: counter-clockwise about
+    the centre); wheel_radius_m [m]; max_wheel_speed_radps [rad/s] caps every wheel; port and baud of the
+    serial link to the wheel controller."""
+
+    wheel_angles_deg: tuple[float, ...] = checked(
+        ListOf(Num(-360.0, 360.0), min_len=3), (90.0, 210.0, 330.0)
+    )
+    wheel_radius_m: float = checked(Num(0.0, 0.5, lo_open=True), 0.02)
+    centre_distance_m: float = checked(Num(0.0, 2.0, lo_open=True), 0.04)
+    max_wheel_speed_radps: float = checked(Num(0.0, 1000.0, lo_open=True), 60.0)
+    port: str = checked(Str(), "/dev/ttyUSB0")
+    baud: int = checked(OneOf(BAUD_RATES), 115200)
+
+
+def _check_base(cfg: BaseConfig, ctx: Ctx, where: str) -> None:
+    """3 or 4 wheels whose rolling directions and offsets can make every motion (vx, vy, wz): some three
+    wheels' rows (-sin a, cos a, 1) of the inverse kinematics are independent."""
+    angles = [math.radians(a) for a in cfg.wheel_angles_deg]
+    if len(angles) > 4:
+        raise ctx.fail(f"{where}.wheel_angles_deg", f"expected 3 or 4 wheels, got {len(angles)}")
+    rows = [(-math.sin(a), math.cos(a), 1.0) for a in angles]
+
+    def det(a: tuple[float, ...], b: tuple[float, ...], c: tuple[float, ...]) -> float:
+        return a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (
+            b[0] * c[1] - b[1] * c[0]
+        )
+
+    if all(abs(det(*rows_3)) < 1e-6 for rows_3 in itertools.combinations(rows, 3)):
+        shown = ", ".join(f"{a:g}" for a in cfg.wheel_angles_deg)
+        raise ctx.fail(
+            f"{where}.wheel_angles_deg",
+            f"wheels at [{shown}] deg cannot make every motion (angles that coincide modulo 360 deg)",
+        )
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     """One robot after layering (all -> robot_types.<type> -> the robot's own keys)."""
@@ -235,6 +281,10 @@ class RobotConfig:
     max_accel_mps2: float  # the base's acceleration limit [m/s^2]
     enabled: bool  # disabled robots stay in the file but do not fly
     zenoh: Path  # its agent's zenoh session config (default: the fleet's zenoh.robot)
+    # The frame of its velocity commands (onboard.heading): "world" (the mocap system's), or "body" (its own,
+    # rotated by its mocap heading: omnidirectional bases take body-frame velocity). Any layer may set it.
+    command_frame: str = "world"
+    base: BaseConfig = BaseConfig()  # its type's base (robot_types.<type>.base), for `meca base`
 
 
 @dataclass(frozen=True)
@@ -302,6 +352,7 @@ _LAYER = {
     "type": Str(pattern=NAME_RE, desc=NAME_DESC),
     "enabled": Bool(),
     "zenoh": FilePath(),
+    "command_frame": Str(choices=("world", "body")),  # onboard.heading.COMMAND_FRAMES (a test holds so)
     **_PARAMS,
 }
 _ROBOT = Section(
@@ -318,7 +369,18 @@ _FLEET = Section(
         "auth": (Record(AuthConfig), REQUIRED),
         "zenoh": (Record(ZenohRoles), REQUIRED),
         "all": (Section({key: (check, ABSENT) for key, check in _LAYER.items()}), {}),
-        "robot_types": (MapOf(Section({key: (check, ABSENT) for key, check in _PARAMS.items()})), {}),
+        "robot_types": (
+            MapOf(
+                Section(
+                    {
+                        **{key: (check, ABSENT) for key, check in _PARAMS.items()},
+                        "command_frame": (_LAYER["command_frame"], ABSENT),
+                        "base": (Record(BaseConfig), ABSENT),
+                    }
+                )
+            ),
+            {},
+        ),
         "robots": (ListOf(_ROBOT, min_len=1), REQUIRED),
     }
 )
@@ -339,6 +401,8 @@ def _resolve_robot(i: int, own: dict[str, Any], raw: dict[str, Any], ctx: Ctx) -
     for key in _PARAMS:
         if key not in params:
             raise ctx.fail(f"{where}.{key}", f"missing (set it in all, robot_types.{type_name} or the robot)")
+    frame = types[type_name].get("command_frame", base.get("command_frame", "world"))
+    params["command_frame"] = own.get("command_frame", frame)  # the most specific layer wins, as above
     return RobotConfig(
         id=own["id"],
         body=own.get("body", own["id"]),
@@ -353,6 +417,9 @@ def load_fleet(path: str | os.PathLike[str]) -> FleetConfig:
     """Read and validate a fleet file (deploy/fleet.yaml); raises ConfigError naming the file and key."""
     ctx = context_of(path)
     raw = _FLEET.parse(top_mapping(_read_config(path, "--fleet"), ctx), ctx, "")
+    for name, robot_type in raw["robot_types"].items():
+        if "base" in robot_type:
+            _check_base(robot_type["base"], ctx, f"robot_types.{name}.base")
     robots = tuple(_resolve_robot(i, own, raw, ctx) for i, own in enumerate(raw["robots"]))
     unique(robots, "id", "robots", ctx)
     unique(robots, "body", "robots", ctx)

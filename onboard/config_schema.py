@@ -222,6 +222,19 @@ class WordOrPath(Check):
         return str(Path(os.path.normpath(ctx.base / Path(value).expanduser())))
 
 
+class OneOf(Check):
+    """One of a few integers (e.g. the baud rates a serial port supports); a bool is never one."""
+
+    def __init__(self, values: tuple[int, ...]) -> None:
+        self.values = values
+        self.desc = "one of " + ", ".join(str(v) for v in values)
+
+    def parse(self, value: Any, ctx: Ctx, where: str) -> Any:
+        if isinstance(value, bool) or not isinstance(value, int) or value not in self.values:
+            raise self.bad(value, ctx, where)
+        return value
+
+
 class Vec(Check):
     """A fixed-length list of numbers, stored as a tuple."""
 

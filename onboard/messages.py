@@ -18,7 +18,7 @@ strings, the plant control's cross-field rules.
 
 Every field is required on the wire: a sender that leaves out `valid` must not have its body read as valid, so
 no field has a default (the plant control's optional fields excepted, as its format always had them, a
-mocap frame's `source` and a body's `yaw_rad`, which frames recorded before them lack).
+mocap frame's `source`, a body's `yaw_rad` and a command's `frame`, which messages recorded before them lack).
 
 Messages built in code are checked when they are encoded: `encode` runs the decoder over its own output, so
 what leaves a process is exactly what a receiver accepts, and a bad value raises WireError at the sender with
@@ -41,6 +41,7 @@ from typing import Annotated, Any, ClassVar, Literal
 import msgspec
 
 from onboard.errors import ProtocolError
+from onboard.heading import COMMAND_FRAMES  # the frames of a command's velocity
 from onboard.keys import ID_PATTERN
 from onboard.spec import N_ACTIONS
 
@@ -48,6 +49,7 @@ __all__ = [
     "AUTH_REASONS",
     "BODY_KINDS",
     "BODY_NAME_MAX_LEN",
+    "COMMAND_FRAMES",
     "COMMAND_MODES",
     "CONTROL_ACTIONS",
     "DECODE_REASONS",
@@ -68,6 +70,8 @@ __all__ = [
     "MissionState",
     "MocapBody",
     "MocapFrame",
+    "ModelEntry",
+    "ModelSwitch",
     "PlantControl",
     "PlantTruth",
     "RawBody",
@@ -75,6 +79,7 @@ __all__ = [
     "RobotCommand",
     "RobotStatus",
     "SignedMission",
+    "SignedModelSwitch",
     "WireError",
     "decode",
     "encode",
@@ -262,6 +267,8 @@ class RobotCommand(msgspec.Struct, omit_defaults=True, **_MESSAGE):
 
     mode: "run" (track velocity_mps), "hold" (zero velocity, ready to resume), "stop" (mission over), "estop".
     mac: HMAC-SHA256 (hex) under the robot's key (onboard.robot_auth), "" (left out on the wire) unsigned.
+    frame: the frame of velocity_mps (onboard.heading): "world", or "body" (the robot's own, x ahead, rotated by
+    its mocap heading); "world" is left out on the wire, so commands recorded before the field read as world.
     """
 
     SCHEMA_NAME: ClassVar[str] = "meca.RobotCommand"
@@ -270,9 +277,10 @@ class RobotCommand(msgspec.Struct, omit_defaults=True, **_MESSAGE):
     t_ns: UInt
     robot_id: Id
     action: Annotated[int, msgspec.Meta(ge=0, le=N_ACTIONS - 1)]
-    velocity_mps: Annotated[Velocity, msgspec.Meta(description="velocity setpoint [m/s, world frame]")]
+    velocity_mps: Annotated[Velocity, msgspec.Meta(description="velocity setpoint [m/s, in `frame`]")]
     mode: Literal[COMMAND_MODES]  # type: ignore[valid-type]
     mac: Sha256 = ""
+    frame: Literal[COMMAND_FRAMES] = "world"  # type: ignore[valid-type]
 
 
 class RobotStatus(msgspec.Struct, omit_defaults=True, **_MESSAGE):
@@ -331,6 +339,52 @@ class SignedMission(msgspec.Struct, **_MESSAGE):
 
     def __post_init__(self) -> None:
         if type(self.command) is _OtherVersion:
+            raise WireError("version", f"payload: protocol version 0, expected {PROTOCOL_VERSION}")
+
+
+ModelName = Annotated[str, msgspec.Meta(pattern=f"^{_MISSION_ID}\\Z")]  # e.g. meca_rg_ring
+_MetaKey = Annotated[str, msgspec.Meta(min_length=1, max_length=BODY_NAME_MAX_LEN)]
+_MetaValue = Annotated[str, msgspec.Meta(max_length=1024)]
+
+
+class ModelEntry(msgspec.Struct, omit_defaults=True, **_MESSAGE):
+    """A model manifest entry as a model server hands it out with the model's bytes: name, the file's sha256,
+    its ONNX metadata, and signature: HMAC-SHA256 (hex) under the fleet key over the canonical encoding of
+    the entry without it (onboard.model_auth); "" (left out on the wire) unsigned, which no agent accepts."""
+
+    SCHEMA_NAME: ClassVar[str] = "meca.ModelEntry"
+
+    name: ModelName
+    sha256: Mac
+    metadata: Annotated[dict[_MetaKey, _MetaValue], msgspec.Meta(max_length=MAX_PARAMS)]
+    signature: Sha256 = ""
+
+
+class ModelSwitch(msgspec.Struct, **_MESSAGE):
+    """An order to run another model of the fleet (unsigned form): its manifest name and sha256; robots: the
+    ids it is for, empty for every robot; seq grows per sender as a mission command's (onboard.model_fetch)."""
+
+    SCHEMA_NAME: ClassVar[str] = "meca.ModelSwitch"
+
+    seq: UInt
+    t_ns: Annotated[int, msgspec.Meta(ge=0, le=MAX_UINT, description="send time [ns, wall clock]")]
+    fleet: Id
+    sender: Id
+    robots: Annotated[tuple[Id, ...], msgspec.Meta(max_length=MAX_BODIES)]
+    name: ModelName
+    sha256: Mac
+
+
+class SignedModelSwitch(msgspec.Struct, **_MESSAGE):
+    """A model switch with its HMAC-SHA256 (hex) under the fleet key; decoding does NOT authenticate it."""
+
+    SCHEMA_NAME: ClassVar[str] = "meca.SignedModelSwitch"
+
+    switch: ModelSwitch | _OtherVersion = msgspec.field(name="payload")
+    mac: Mac = msgspec.field()
+
+    def __post_init__(self) -> None:
+        if type(self.switch) is _OtherVersion:
             raise WireError("version", f"payload: protocol version 0, expected {PROTOCOL_VERSION}")
 
 
@@ -483,6 +537,9 @@ Message = (
     | MissionState
     | PlantControl
     | PlantTruth
+    | ModelEntry
+    | ModelSwitch
+    | SignedModelSwitch
 )
 MESSAGE_TYPES: dict[str, type] = {
     c.SCHEMA_NAME: c
@@ -496,6 +553,9 @@ MESSAGE_TYPES: dict[str, type] = {
         MissionState,
         PlantControl,
         PlantTruth,
+        ModelEntry,
+        ModelSwitch,
+        SignedModelSwitch,
     )
 }
 # keys.parse(key).topic -> schema name of what is published there (alive tokens carry no payload).

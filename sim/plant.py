@@ -9,6 +9,7 @@ World (SI units, world frame, z up; pymunk Space without gravity, no built-in da
 
 - **Robots**: dynamic discs (radius from fleet.yaml) of `robot_mass_kg` = 1 kg (a small omni base of 10 cm
   diameter with its battery), rotation locked (an omnidirectional base translates without turning). Each
+  keeps the heading it starts with (`headings` of the plant: 0 unless given; no rotation dynamics) and
   tracks its velocity setpoint through a first-order lag with time constant `motor_tau_s` (50 ms: the
   velocity loop of a small wheeled base settles within one 0.1 s policy step, as the training dynamics
   assume) and a force limit m * max_accel_mps2 of the robot's type (8 m/s^2 in deploy/fleet.yaml, above the
@@ -17,6 +18,8 @@ World (SI units, world frame, z up; pymunk Space without gravity, no built-in da
   The setpoint is the newest command's velocity (clipped to the type's max_speed_mps) while the command is
   fresher than `cmd_timeout_s` (0.3 s, three policy periods) and its mode is "run"; otherwise (no command
   yet, a stale one, hold/stop/estop) the setpoint is zero: the base brakes to a stop at its force limit.
+  A setpoint in the body frame (`set_command(..., frame="body")`: the commands of a robot whose command_frame
+  is body) is turned into the world frame by the robot's heading: v_world = R(yaw) v_body (`onboard.heading`).
 - **Targets**: dynamic discs of MASS_KG (1 kg) fleeing as the training env's targets do, by the scene's escape
   preset (`onboard.targets`, the mission's `target_escape`; rule from `sim.escape`, batch 1): the preset's
   force per kg along the escape direction (zero while no robot is within its sensing radius), recomputed
@@ -34,11 +37,11 @@ World (SI units, world frame, z up; pymunk Space without gravity, no built-in da
   0.1 mm (its default, 0.1, is meant for pixels). Physics substeps at `substep_hz` = 400 Hz (>= 200 Hz).
 
 Outputs: positions and velocities; headings (`headings`: each body's pymunk angle, wrapped to [-pi, pi];
-the plant has no angular command and the rotation is locked, so they stay 0, and the raw mocap frames carry
-them as a real system's rigid-body yaw); contact events (a pymunk `begin` callback per pair of kinds: one
-event per new touch of two shapes, counted per kind and per pair); minimum surface gaps [m] (centre distance
-minus both radii, negative when overlapping) between robots, robot-obstacle, robot-target and robot-wall, now
-and since the last reset, checked after every `advance_to`.
+the plant has no angular command and the rotation is locked, so they stay at the start headings, 0 unless
+given, and the raw mocap frames carry them as a real system's rigid-body yaw); contact events (a pymunk
+`begin` callback per pair of kinds: one event per new touch of two shapes, counted per kind and per pair);
+minimum surface gaps [m] (centre distance minus both radii, negative when overlapping) between robots,
+robot-obstacle, robot-target and robot-wall, now and since the last reset, checked after every `advance_to`.
 
 Mocap (`sim.mocap.MocapEmulator`): raw frames of the positions and headings per capture, with noise, dropout,
 a publication delay and fault windows (occlusion, dropout bursts, extra latency, a noise change).
@@ -76,6 +79,7 @@ import pymunk.batch
 
 from onboard import protocol
 from onboard.errors import ConfigError
+from onboard.heading import BODY, COMMAND_FRAMES, WORLD, to_world
 from onboard.messages import CONTROL_ACTIONS, PlantControl, PlantTruth, decode, encode
 from sim.escape import make_escape
 from sim.scene import PlantParams, Scene, spawn_layout
@@ -128,6 +132,8 @@ class Plant:
 
     positions: optional explicit start centres {robot or target id: (x, y)} [m]; the others spawn at random
     from `seed` (non-overlapping, in the spawn square, clear of the obstacles and of the given ones).
+    headings: optional start headings {robot or target id (or mocap name): yaw [rad, about world z]}, kept
+    over every reset; the others start at 0.
     """
 
     def __init__(
@@ -137,6 +143,7 @@ class Plant:
         *,
         seed: int = 0,
         positions: Mapping[str, Sequence[float]] | None = None,
+        headings: Mapping[str, float] | None = None,
     ) -> None:
         self.scene = scene
         self.params = params = params or PlantParams()
@@ -157,6 +164,7 @@ class Plant:
         self._obs_pos = np.array([o.position_m for o in scene.obstacles], dtype=np.float64).reshape(-1, 2)
         self._obs_rad = np.array([o.radius_m for o in scene.obstacles], dtype=np.float64)
         self._robot_vmax = np.array([r.max_speed_mps for r in scene.robots])
+        self._start_yaw = self._start_headings(headings or {})
         self._robot_fmax = np.array([r.max_accel_mps2 for r in scene.robots]) * params.robot_mass_kg
         self._motor_gain = -math.expm1(-self._dt / params.motor_tau_s) / self._dt  # (1 - e^(-dt/tau)) / dt
         self.targets_dynamics = dyn = scene.target_escape
@@ -267,9 +275,9 @@ class Plant:
         seed = self.seed + self.resets if seed is None else int(seed)
         self.last_seed = seed
         start = self._start_positions(np.random.default_rng(seed), positions or {})
-        for body, p in zip(self._bodies, start, strict=True):
+        for body, p, yaw in zip(self._bodies, start, self._start_yaw, strict=True):
             body.position = (float(p[0]), float(p[1]))
-            body.angle = 0.0
+            body.angle = float(yaw)  # the start heading (rotation is locked: it stays)
             body.velocity = (0.0, 0.0)
             body.force = (0.0, 0.0)
         self._cmd_v[:] = 0.0
@@ -282,6 +290,20 @@ class Plant:
         self.min_separation_m: dict[str, float] = dict.fromkeys(SEPARATION_KINDS, math.inf)
         self._escape_phase = self._n_sub  # the escape direction is recomputed at the next substep
         self._update_separations()
+
+    def _start_headings(self, given: Mapping[str, float]) -> np.ndarray:
+        """(N + K,) start heading [rad] of each robot and target: the given ones, 0 for the others."""
+        yaw = np.zeros(self.n_robots + self.n_targets)
+        for key, value in given.items():
+            i = self._index.get(key)
+            if i is None:
+                raise ConfigError(
+                    f"headings: no robot or target {key!r} in the plant (it has {', '.join(self.ids)})"
+                )
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"headings: {key}: expected a finite yaw [rad], got {value!r}")
+            yaw[i] = math.atan2(math.sin(value), math.cos(value))
+        return yaw
 
     def _start_positions(self, rng: np.random.Generator, given: Mapping[str, Sequence[float]]) -> np.ndarray:
         sc, e = self.scene, self.n_robots + self.n_targets
@@ -364,12 +386,20 @@ class Plant:
         return robot_id in self._robot_index
 
     def set_command(
-        self, robot_id: str, velocity_mps: Sequence[float], mode: str = "run", t_s: float | None = None
+        self,
+        robot_id: str,
+        velocity_mps: Sequence[float],
+        mode: str = "run",
+        t_s: float | None = None,
+        frame: str = WORLD,
     ) -> None:
-        """The base's new setpoint [m/s, world frame], received at plant time t_s (default now).
+        """The base's new setpoint [m/s, in `frame`], received at plant time t_s (default now).
 
-        mode "run" tracks it; "hold", "stop" and "estop" brake to zero. The setpoint is clipped to the robot
-        type's max speed. KeyError for a robot the plant does not have, ValueError for a bad setpoint.
+        mode "run" tracks it; "hold", "stop" and "estop" brake to zero. frame "body": the setpoint is in the
+        robot's body frame and turned by its heading now (v_world = R(yaw) v_body); in-process callers may
+        give any robot world-frame setpoints (the plant node takes a robot's commands only in its
+        command_frame, as its base would). The setpoint is clipped to the robot type's max speed. KeyError
+        for a robot the plant does not have, ValueError for a bad setpoint, mode or frame.
         """
         i = self._robot_index.get(robot_id)
         if i is None:
@@ -379,6 +409,10 @@ class Plant:
             raise ValueError(f"velocity setpoint must be 2 finite numbers, got {velocity_mps!r}")
         if mode not in protocol.COMMAND_MODES:
             raise ValueError(f"mode must be one of {protocol.COMMAND_MODES}, got {mode!r}")
+        if frame not in COMMAND_FRAMES:
+            raise ValueError(f"frame must be one of {COMMAND_FRAMES}, got {frame!r}")
+        if frame == BODY:
+            v = np.array(to_world((float(v[0]), float(v[1])), self._bodies[i].angle))
         speed = math.hypot(v[0], v[1])
         if speed > self._robot_vmax[i]:
             v = v * (self._robot_vmax[i] / speed)

@@ -5,7 +5,9 @@ One process, one zenoh session (fleet.yaml's zenoh.plant unless --zenoh), everyt
 plant time advances with clock time, so at scale 2 the world runs twice as fast as the wall clock):
 
     in   meca/<fleet>/robot/*/cmd            RobotCommand of every robot (strict decode; malformed, unknown
-                                             robot or a robot_id that differs from the key's are counted)
+                                             robot or a robot_id that differs from the key's are counted;
+                                             so is one whose frame is not the robot's command_frame, which
+                                             the base ignores: sim.plant turns body-frame ones by the heading)
     in   meca/<fleet>/ground/mission_state   MissionState: with --targets mission (default) the targets flee
                                              only while the mission is RUNNING (an episode starts at rest)
     in   meca/<fleet>/plant/control          PlantControl faults and resets (sim.plant module doc)
@@ -86,7 +88,7 @@ class NodeOptions:
     targets: str = "mission"  # mission: flee while RUNNING; always; static: never
     truth_rate_hz: float = 10.0
     duration_s: float | None = None  # stop after this much clock time (None: until a signal)
-    positions_path: Path | None = None  # YAML/JSON {id: [x, y]} of explicit start positions
+    positions_path: Path | None = None  # YAML/JSON {id: [x, y] or [x, y, yaw_rad]} of explicit start poses
     node_id: str = "sim"
     plant: PlantParams = field(default_factory=PlantParams)
     target_escape: str | None = None  # escape preset (onboard.targets) instead of the mission's
@@ -99,8 +101,9 @@ class NodeOptions:
         keys.check_id(self.node_id, "--node-id")
 
 
-def load_positions(path: Path) -> dict[str, tuple[float, float]]:
-    """Start positions from a YAML or JSON file: a mapping {robot or target id: [x, y]} [m]."""
+def load_poses(path: Path) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
+    """Start poses from a YAML or JSON file: a mapping {robot or target id: [x, y] or [x, y, yaw]} [m, rad];
+    returns (positions, the headings given)."""
     try:
         data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -109,14 +112,16 @@ def load_positions(path: Path) -> dict[str, tuple[float, float]]:
         raise ConfigError(f"{path}: cannot read positions: {' '.join(str(exc).split())[:200]}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping {{id: [x, y]}}")
-    out = {}
+    out, headings = {}, {}
     for key, value in data.items():
-        ok = isinstance(value, list) and len(value) == 2
+        ok = isinstance(value, list) and len(value) in (2, 3)
         ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
         if not isinstance(key, str) or not ok:
-            raise ConfigError(f"{path}: {key!r}: expected [x, y] in metres")
+            raise ConfigError(f"{path}: {key!r}: expected [x, y] in metres or [x, y, yaw] (yaw in radians)")
         out[key] = (float(value[0]), float(value[1]))
-    return out
+        if len(value) == 3:
+            headings[key] = float(value[2])
+    return out, headings
 
 
 class PlantNode:
@@ -144,9 +149,13 @@ class PlantNode:
         self.clock = clock or clock_from_env(options.time_scale, options.epoch_ns)
         self.zenoh_path = options.zenoh_path or self.fleet.zenoh.plant
         self.zenoh_config = zenoh_config if zenoh_config is not None else load_config(self.zenoh_path)
-        self.positions = load_positions(options.positions_path) if options.positions_path else None
+        poses = load_poses(options.positions_path) if options.positions_path else (None, {})
+        self.positions, headings = poses
         self.scene = Scene.from_configs(self.fleet, self.mission)
-        self.plant = Plant(self.scene, options.plant, seed=options.seed, positions=self.positions)
+        self.plant = Plant(
+            self.scene, options.plant, seed=options.seed, positions=self.positions, headings=headings
+        )
+        self._frames = {r.id: r.command_frame for r in self.scene.robots}
         self.plant.set_targets_active(options.targets == "always")
         self.mocap = MocapEmulator(
             self.scene.body_names,
@@ -175,6 +184,7 @@ class PlantNode:
             "commands_malformed": 0,
             "commands_unknown_robot": 0,
             "commands_rejected": 0,  # failed authentication (forged, unsigned, another robot's, replayed)
+            "commands_wrong_frame": 0,  # authentic, but not in the robot's command_frame: ignored
             "states": 0,
             "states_malformed": 0,
             "controls": 0,
@@ -245,9 +255,15 @@ class PlantNode:
                 self._rejects_logged_ns = recv_ns  # one line a second at most: a flood cannot fill the log
                 _log(f"command rejected ({exc.reason}, {self.counts['commands_rejected']} so far): {exc}")
             return
+        if cmd.frame != self._frames[robot_id]:  # a base moves wrongly on another frame's velocity
+            self.counts["commands_wrong_frame"] += 1
+            if self.counts["commands_wrong_frame"] == 1:
+                want = self._frames[robot_id]
+                _log(f"ignoring {robot_id}'s {cmd.frame}-frame commands: its command_frame is {want}")
+            return
         self.counts["commands"] += 1
         self._cmd_latency_ms.append((recv_ns - cmd.t_ns) * 1e-6)
-        self.plant.set_command(robot_id, cmd.velocity_mps, cmd.mode, t_s=max(recv_s, 0.0))
+        self.plant.set_command(robot_id, cmd.velocity_mps, cmd.mode, t_s=max(recv_s, 0.0), frame=cmd.frame)
 
     def _apply_state(self, payload: bytes) -> None:
         try:

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from onboard.errors import ConfigError
+from onboard.heading import COMMAND_FRAMES
 from onboard.spec import DAMPING, DT_S, MASS_KG, SPAWN_SIDE_M
 from onboard.targets import DEFAULT_TARGETS, TargetDynamics, parse_targets
 
@@ -78,13 +79,15 @@ class PlantParams:
 
 @dataclass(frozen=True)
 class RobotSpec:
-    """One robot: fleet id, mocap body name, disc radius [m], speed [m/s] and acceleration [m/s^2] limits."""
+    """One robot: fleet id, mocap body name, disc radius [m], speed [m/s] and acceleration [m/s^2] limits,
+    and the frame its base takes velocity commands in (onboard.heading: "world" or "body")."""
 
     id: str
     body: str
     radius_m: float = 0.05
     max_speed_mps: float = 1.0
     max_accel_mps2: float = 8.0
+    command_frame: str = "world"
 
 
 @dataclass(frozen=True)
@@ -124,6 +127,11 @@ class Scene:
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         _check(len(self.robots) >= 1, "the plant needs at least one robot")
+        for r in self.robots:
+            _check(
+                r.command_frame in COMMAND_FRAMES,
+                f"robot {r.id}: command_frame must be one of {', '.join(COMMAND_FRAMES)}, got {r.command_frame!r}",
+            )
         ids = [s.id for s in (*self.robots, *self.targets, *self.obstacles)]
         _check(len(set(ids)) == len(ids), f"duplicate id among robots, targets and obstacles: {ids}")
         names = [s.body for s in (*self.robots, *self.targets)]
@@ -139,7 +147,7 @@ class Scene:
         """The enabled robots of a fleet file and the targets, obstacles and arena of a mission file."""
         return cls(
             robots=tuple(
-                RobotSpec(r.id, r.body, r.radius_m, r.max_speed_mps, r.max_accel_mps2)
+                RobotSpec(r.id, r.body, r.radius_m, r.max_speed_mps, r.max_accel_mps2, r.command_frame)
                 for r in fleet.enabled_robots
             ),
             targets=tuple(TargetSpec(t.id, t.body, t.radius_m) for t in mission.targets),

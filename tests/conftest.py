@@ -29,7 +29,7 @@ HIL_FIXTURES = frozenset({"hil_flights"})
 # Tests that load every core for seconds (torch training on two threads, 10 robots at 100 Hz for a minute).
 # With pytest-xdist (`make test`, `--dist loadgroup`) they and the HIL runs share one worker, so no two of them
 # run at once: a HIL run's latency bounds then hold beside the light tests of the other worker.
-HEAVY_FILES = ("tests/training/test_mappo.py",)
+HEAVY_FILES = ("tests/training/test_mappo.py", "tests/sim/test_multihost_netns.py")
 HEAVY_TESTS = frozenset(
     {
         "tests/ground/test_recorder.py::test_ten_robots_status_and_mocap_at_100_hz_for_60_s_are_all_recorded_and_valid"

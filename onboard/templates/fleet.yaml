@@ -29,7 +29,10 @@ zenoh:
 
 # Robot definitions in three layers (as Crazyswarm2's crazyflies.yaml): `all` holds defaults, a robot type
 # overrides them, a robot's own keys override both. Keys: type, enabled, radius_m, max_speed_mps,
-# max_accel_mps2, zenoh (a robot's own session config, e.g. its TLS identity).
+# max_accel_mps2, zenoh (a robot's own session config, e.g. its TLS identity), command_frame.
+# command_frame: world (default) sends velocity commands in the mocap world frame; body sends them in the
+# robot's own frame (x ahead), turned by the heading (yaw) its mocap body carries, as real omnidirectional
+# bases take them. A body-frame robot whose mocap frame has no heading holds until the heading is back.
 all:
   type: omni_base
   enabled: true

@@ -23,6 +23,7 @@ from onboard import acl
 from onboard.config import load_fleet
 from onboard.errors import MecaError
 from tests.conftest import REPO_ROOT, free_port, wait_until
+from tests.onboard.pki import make_pki
 
 FLEET = REPO_ROOT / "deploy" / "fleet.yaml"  # fleet demo, backend sim, robots r1..r6
 NEGATIVE_WAIT_S = 1.0  # how long a denied publication is given to arrive anyway
@@ -137,17 +138,8 @@ def test_ids_that_would_share_a_certificate_name_with_a_role_or_exceed_x509_are_
 # --- A real router ------------------------------------------------------------------------------------------
 
 
-def _openssl(folder: Path, *args: str) -> None:
-    subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
-
-
 def _make_pki(folder: Path) -> None:
     """ca.pem (the lab CA), other-ca.pem, and NAME.pem/NAME.key for the router and each client below."""
-    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-days", "2"]
-    for ca, cn in (("ca", "meca-test-ca"), ("other-ca", "meca-other-ca")):
-        _openssl(
-            folder, "req", "-x509", *ec, "-keyout", f"{ca}.key", "-out", f"{ca}.pem", "-subj", f"/CN={cn}"
-        )
     certs = [
         ("router", "localhost", "ca", "DNS:localhost,IP:127.0.0.1"),
         ("ground", "demo-ground", "ca", "DNS:demo-ground"),
@@ -157,13 +149,7 @@ def _make_pki(folder: Path) -> None:
         ("unknown", "demo-r9", "ca", "DNS:demo-r9"),  # signed by the lab CA, not a robot of the fleet
         ("foreign-r1", "demo-r1", "other-ca", "DNS:demo-r1"),  # r1's name, another CA
     ]
-    for name, cn, ca, san in certs:
-        (folder / f"{name}.ext").write_text(f"subjectAltName={san}\n", encoding="utf-8")
-        _openssl(
-            folder, "req", *ec[:5], "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={cn}"
-        )
-        _openssl(folder, "x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key",
-                 "-CAcreateserial", "-days", "2", "-out", f"{name}.pem", "-extfile", f"{name}.ext")  # fmt: skip
+    make_pki(folder, certs)
 
 
 class Router(NamedTuple):

@@ -60,7 +60,7 @@ def test_broken_fleet_prints_one_line_naming_file_and_key_and_exits_2(tmp_path):
     line = _one_line_error(_meca("config", "check", "--fleet", str(broken)))
     assert line == (
         f"meca: error: {broken}: robots[2].colour: unknown key "
-        "(expected one of id, body, type, enabled, zenoh, radius_m, max_speed_mps, max_accel_mps2)"
+        "(expected one of id, body, type, enabled, zenoh, command_frame, radius_m, max_speed_mps, max_accel_mps2)"
     )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import fnmatch
+import hashlib
 import json
 import subprocess
 from pathlib import Path
@@ -85,6 +86,29 @@ def test_the_lab_folder_passes_config_check_run_from_another_folder(tmp_path):
         assert report["derived"]["model_exists"] is False
         assert report["checks"]["fleet_key"]["source"] == "env MECA_FLEET_KEY"
     assert json.loads(result.stdout)["fleet"]["auth"]["key_file"] is None  # fleet-lab.yaml: env only
+
+
+def test_the_key_made_with_keys_new_where_the_lab_folder_names_it_passes_config_check(tmp_path):
+    lab = tmp_path / "lab"
+    assert _meca("init", str(lab), cwd=tmp_path).returncode == 0
+    yaml = pytest.importorskip("yaml")
+    named = yaml.safe_load((lab / "fleet.yaml").read_text(encoding="utf-8"))["auth"]["key_file"]
+    key = lab / named  # relative to the lab folder, as config check resolves it
+    made = _meca("keys", "new", str(key), cwd=tmp_path)
+    assert made.returncode == 0, made.stderr
+    assert key.stat().st_mode & 0o777 == 0o600
+    result = _meca(
+        "config", "check", "--fleet", str(lab / "fleet.yaml"), "--mission", str(lab / "mission.yaml"), "--json",
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    checked = report["checks"]["fleet_key"]
+    assert checked["source"].startswith("file ") and (tmp_path / checked["source"][5:]).resolve() == key
+    hex_lines = [ln for ln in key.read_text(encoding="utf-8").splitlines() if not ln.startswith("#")]
+    made_key = bytes.fromhex("".join(hex_lines).strip())
+    assert f"sha256 {checked['sha256_prefix']}" in made.stdout  # the key keys new made is the one checked
+    assert checked["bytes"] == 32 and hashlib.sha256(made_key).hexdigest().startswith(checked["sha256_prefix"])
 
 
 def test_without_a_key_config_check_names_the_key_file_to_make(tmp_path):

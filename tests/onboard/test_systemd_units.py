@@ -16,9 +16,10 @@ from tests.cli import meca
 
 ROOT = Path(__file__).resolve().parents[2]
 UNITS = ROOT / "deploy" / "systemd"
-NAMES = ("meca-onboard@.service", "meca-router.service", "meca-ground.service")
+NAMES = ("meca-onboard@.service", "meca-base@.service", "meca-router.service", "meca-ground.service")
 SUBCOMMANDS = {
     "meca-onboard@.service": "onboard",
+    "meca-base@.service": "base",
     "meca-router.service": "router",
     "meca-ground.service": "ground",
 }
@@ -36,7 +37,7 @@ def _exec_start(name: str) -> list[str]:
     return shlex.split(_unit(name)["Service"]["ExecStart"])
 
 
-def test_the_units_are_the_three_services():
+def test_the_units_are_the_four_services():
     assert sorted(p.name for p in UNITS.iterdir()) == sorted(NAMES)
 
 
@@ -72,10 +73,19 @@ def test_exec_start_runs_meca_with_flags_its_help_lists(name):
         )
 
 
-def test_the_onboard_unit_is_a_template_on_the_robot_id():
-    argv = _exec_start("meca-onboard@.service")
+@pytest.mark.parametrize("name", ["meca-onboard@.service", "meca-base@.service"])
+def test_the_robot_units_are_templates_on_the_robot_id(name):
+    argv = _exec_start(name)
     assert argv[argv.index("--robot") + 1] == "%i"
-    assert _unit("meca-onboard@.service")["Service"]["Restart"] == "on-failure"
+    assert _unit(name)["Service"]["Restart"] == "on-failure"
+
+
+def test_the_base_unit_drives_the_serial_port_it_may_open():
+    unit = _unit("meca-base@.service")["Service"]
+    argv = _exec_start("meca-base@.service")
+    assert argv[argv.index("--driver") + 1] == "serial"
+    assert "dialout" in unit["SupplementaryGroups"].split()
+    assert unit.get("PrivateDevices", "no") == "no"  # a private /dev would hide the port
 
 
 def test_the_ground_unit_records_where_it_may_write():
