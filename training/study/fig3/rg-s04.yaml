@@ -1,0 +1,4 @@
+base: ../fig3-base.yaml
+arch: rg
+stages:
+  - {target_speed: 0.4, dagger_iters: 20, updates: 0, expert_robot_horizon_s: 0.1}
