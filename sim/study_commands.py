@@ -8,7 +8,7 @@ import sys
 def register(sub, fmt) -> None:
     st = sub.add_parser(
         "study",
-        help="studies that regenerate the documented comparisons (calibrate the targets to the paper)",
+        help="studies that regenerate the documented comparisons (calibrate the targets, Tables I/II, Fig. 3)",
         formatter_class=fmt,
         description="Studies behind docs/results.md; each writes JSON (and a plot) and resumes when rerun.",
     )
@@ -50,6 +50,10 @@ def register(sub, fmt) -> None:
     c.add_argument("--tie-points", type=float, default=1.0, help="RMS tie band for the MEL tiebreak [points]")
     c.add_argument("--json", action="store_true", help="print the ranking as one JSON object")
     c.set_defaults(func=_calibrate)
+
+    from sim.study_cli import register as register_tables  # table1, table2, fig3
+
+    register_tables(st_sub, fmt)
 
 
 def _calibrate(args) -> int:
