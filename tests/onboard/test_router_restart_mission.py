@@ -1,10 +1,12 @@
-"""A real `meca onboard` agent flying a mission outlives a router restart, and does not drive again on its own.
+"""A real `meca onboard` agent waits for a router started after it, flies, outlives a router restart, and does
+not drive again on its own.
 
 Every piece is a real process on 127.0.0.1: `meca router`, a `meca ground` station (mock mocap source: static
 bodies at the mission's mocap rate, and the mission's heartbeat while it runs) and the agent of r1, each a
-client of the router with the shipped robot client config (it waits and reconnects). The mission is started
-with `meca mission start` as from another shell. The router is killed mid-mission: the agent holds (stale
-mocap, then no heartbeat: the link is lost). A new router on the same port: the station and the agent
+client of the router with the shipped robot client config (it waits and reconnects). The station and the
+agent start 5 s before the router and wait for it. The mission is started with `meca mission start` as from
+another shell. The router is killed mid-mission: the agent holds (stale mocap, then no heartbeat: the link is
+lost). A new router on the same port: the station and the agent
 reconnect, mocap and heartbeats are fresh again, and the agent reports its status but stays in HOLD
 (`onboard.link_watch`) until a new `meca mission start`, after which it runs again.
 """
@@ -31,6 +33,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 model = test_mission_cli.model  # the fixture: a small exported policy and its manifest
 
 TIME_LIMIT_S = 120.0  # longer than the test: the mission runs until the test ends it
+ROUTER_LATE_S = 5.0  # the router starts this long after the station and the agent
 HOLD_WATCH_S = 2.0  # how long the reconnected agent must keep holding with fresh mocap and heartbeats
 
 
@@ -76,7 +79,9 @@ def _log(folder: Path, name: str) -> str:
     return (folder / f"{name}.log").read_text(encoding="utf-8", errors="replace")
 
 
-def test_an_agent_holds_through_a_router_restart_and_runs_again_only_after_a_new_start(tmp_path, model):
+def test_an_agent_waits_for_a_late_router_flies_and_after_a_router_restart_runs_again_only_after_a_new_start(
+    tmp_path, model
+):
     port = free_port()
     files = waiting_fleet(tmp_path, port)  # r1..r3, one target; robots use the shipped robot client config
     mission = files.mission.read_text(encoding="utf-8")
@@ -85,14 +90,18 @@ def test_an_agent_holds_through_a_router_restart_and_runs_again_only_after_a_new
     # The station reconnects as the agent does: the robot client config (never gives up) for its session too.
     ground_cfg = tmp_path / "client-ground-wait.json5"
     ground_cfg.write_text(robot_client_json5(port), encoding="utf-8")
-    procs: dict[str, subprocess.Popen] = {"router": _router(port, tmp_path, 1)}
+    procs: dict[str, subprocess.Popen] = {}
     watch = None
     try:
+        # Station and agent first; the router comes up ROUTER_LATE_S later: both wait for it.
         procs["ground"] = _meca(
             "ground", "--fleet", str(files.fleet), "--mission", str(files.mission), "--zenoh", str(ground_cfg),
             "--source", "mock", "--no-view", log=tmp_path / "ground.log",
         )  # fmt: skip
         procs.update(start_real_agents(files, model, tmp_path, ("r1",)))
+        time.sleep(ROUTER_LATE_S)
+        assert procs["r1"].poll() is None and procs["ground"].poll() is None, _log(tmp_path, "r1")
+        procs["router"] = _router(port, tmp_path, 1)
         watch = StateWatch(port, IDS3)
         up = lambda: (h := _r1(watch)).token and h.state == "IDLE" and watch.state() is not None  # noqa: E731
         assert wait_until(lambda: up() or procs["r1"].poll() is not None, timeout_s=60.0), _log(
