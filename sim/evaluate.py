@@ -154,8 +154,10 @@ def evaluate(
     targets: str | TargetDynamics = DEFAULT_TARGETS,
     paper_pairs: str = "neighbour",
     criterion: str = "paper",
+    first_seed: int = 0,
 ) -> EvalResult:
-    """Run `episodes` episodes for each of `seeds` seeds; every env slot contributes exactly one episode.
+    """Run `episodes` episodes for each of `seeds` seeds (first_seed, first_seed + 1, ...); every env slot
+    contributes exactly one episode.
 
     Counting only the first episode of each slot avoids biasing the rates toward short episodes. targets: the
     escape preset (onboard.targets); paper_pairs: the paper criterion's pairs (sim.vecenv.VecEnv); criterion:
@@ -165,7 +167,7 @@ def evaluate(
 
     succ, succ_s, coll, rets, lens = [], [], [], [], []
     failures: dict[str, int] = {}
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         policy, reset = make_policy(
             policy_spec, n_robots, n_targets, seed, sample, expert_robot_horizon_s, expert_slot_radius
         )
@@ -243,8 +245,12 @@ def format_table(results: list[EvalResult]) -> str:
         for r in results:
             n = [r.failures.get(k, 0) for k in FAILURE_KINDS]
             lines.append(f"{r.target_speed:6.2f} {n[0]:14d} {n[1]:12d} {n[2]:14d}")
-        lines.append(f"short: a target with fewer than {B_MIN} robots nearest it; unseen: no robot of the fuller")
-        lines.append(f"groups within {VISUAL_RADIUS_M} m of it; groups formed: a ring not yet within the success test")
+        lines.append(
+            f"short: a target with fewer than {B_MIN} robots nearest it; unseen: no robot of the fuller"
+        )
+        lines.append(
+            f"groups within {VISUAL_RADIUS_M} m of it; groups formed: a ring not yet within the success test"
+        )
     return "\n".join(lines)
 
 

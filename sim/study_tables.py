@@ -25,8 +25,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 TARGETS = "calibrated"
 PAPER_PAIRS = "neighbour"
 CRITERION = "paper"
@@ -129,47 +127,32 @@ def model_path(arch: str, models_dir: str | os.PathLike, rg_model: str | os.Path
 
 
 def evaluate_seed(policy_spec: str, task: Task, episodes: int, seed: int) -> dict:
-    """One seed of `sim.evaluate.evaluate` on `task` (same policy, env seed 10000 + seed, first episode of each
-    env slot), as a dict of sums so that seeds pool exactly."""
-    from sim.evaluate import make_policy
-    from sim.vecenv import VecEnv
+    """Seed `seed` of `sim.evaluate.evaluate` on `task` (env seed 10000 + seed, the first episode of each env
+    slot), as a dict of sums so that seeds pool exactly."""
+    from sim.evaluate import evaluate
 
-    policy, reset = make_policy(policy_spec, task.n_robots, task.n_targets, seed)
-    env = VecEnv(
-        n_envs=episodes,
-        n_robots=task.n_robots,
-        n_targets=task.n_targets,
-        n_obstacles=task.n_obstacles,
-        target_speed=task.target_speed,
-        seed=10_000 + seed,
+    r = evaluate(
+        policy_spec,
+        task.n_robots,
+        task.n_targets,
+        task.n_obstacles,
+        task.target_speed,
+        episodes,
+        seeds=1,
         targets=TARGETS,
         paper_pairs=PAPER_PAIRS,
-        success_criterion=CRITERION,
+        criterion=CRITERION,
+        first_seed=seed,
     )
-    obs = env.reset()
-    finished = np.zeros(episodes, bool)
-    sums = {
-        "successes": 0,
-        "successes_strict": 0,
-        "contacts": 0,
-        "return_sum": 0.0,
-        "success_length_sum": 0.0,
+    successes = round(r.success_rate * r.episodes)
+    return {
+        "episodes": r.episodes,
+        "successes": successes,
+        "successes_strict": round(r.success_rate_strict * r.episodes),
+        "contacts": round(r.collision_rate * r.episodes),
+        "return_sum": r.mer * r.episodes,
+        "success_length_sum": r.mel * successes if successes else 0.0,
     }
-    while not finished.all():
-        obs, _, done, info = env.step(policy(obs, env.world))
-        ep = info["episode"]
-        first = ~finished[ep["env"]]
-        if first.any():
-            ok = np.asarray(ep["success_paper"][first], bool)
-            sums["successes"] += int(ok.sum())
-            sums["successes_strict"] += int(np.sum(ep["success_strict"][first]))
-            sums["contacts"] += int(np.sum(ep["collision"][first]))
-            sums["return_sum"] += float(np.sum(ep["return"][first]))
-            sums["success_length_sum"] += float(np.sum(np.asarray(ep["length"][first], float)[ok]))
-            finished[ep["env"][first]] = True
-        if done.any() and reset is not None:
-            reset(done)
-    return {"episodes": episodes, **sums}
 
 
 def pool(cells: list[dict]) -> dict:
