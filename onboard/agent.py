@@ -19,10 +19,10 @@ arrives instead, so commands follow the mocap rate; the 10 Hz clock tick still r
 Inputs, handled on zenoh's threads without blocking (the callbacks hand over, the mission callback after
 verifying; they never call zenoh):
 - meca/<fleet>/mocap: each payload is kept undecoded, with its receive time, in a slot of size one
-  (`MocapSlot`); a payload replaced before a tick took it counts as dropped, so a flood costs a copy per
-  frame. The tick decodes the payload it takes: a malformed one is counted and dropped (the frame in use
-  stays), a frame is checked for plausibility (`onboard.mocap_check`) and becomes the frame in use. Those
-  checks see the frames the ticks take, not every frame on the wire. The ego robot is the body whose id
+  (`onboard.slots.MocapSlot`); a payload replaced before a tick took it counts as dropped, so a flood costs a
+  copy per frame. The tick decodes the payload it takes: a malformed one is counted and dropped (the frame
+  in use stays), a frame is checked for plausibility (`onboard.mocap_check`) and becomes the frame in use.
+  Those checks see the frames the ticks take, not every frame on the wire. The ego robot is the body whose id
   is the robot's fleet id (or its mocap body name); other robots, targets and obstacles are the bodies of
   each kind; bodies marked invalid are masked; obstacles of the mission file that the frame lacks are added.
   The pads are the model's (`PolicyModel.pads`), raised to the frame's counts where it has more entities.
@@ -67,7 +67,6 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from onboard import keys, protocol, robot_auth, spec, state
@@ -89,6 +88,7 @@ from onboard.model import PolicyModel
 from onboard.model_fetch import ModelSwitcher
 from onboard.protocol import AuthError, MissionCommand, MissionVerifier, MocapFrame, RobotCommand, RobotStatus
 from onboard.robot_auth import RobotKeys
+from onboard.slots import LatencyWindow, LatestSlot, MocapSlot  # noqa: F401  (LatestSlot: importers)
 from onboard.zsession import ZenohSession, load_config
 
 ALIVE_ROLE = "robot"  # liveliness role of agents: meca/<fleet>/alive/robot/<id>
@@ -115,101 +115,6 @@ class AgentOptions:
     allow_dev_key: bool = False  # accept the public demo key under backend: real (`--dev`)
     status_period_s: float = STATUS_PERIOD_S
     latency_window: int = LATENCY_WINDOW
-
-
-# --- Small parts, each testable without zenoh ---------------------------------------------------------------
-
-
-class LatestSlot:
-    """Newest-only hand-over from a zenoh callback to the main loop: put() replaces, take() reads.
-
-    `dropped` counts items replaced before anyone took them.
-    """
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._item: Any = None
-        self._fresh = False
-        self.dropped = 0
-
-    def put(self, item: Any) -> None:
-        with self._lock:
-            if self._fresh:
-                self.dropped += 1
-            self._item, self._fresh = item, True
-
-    def take(self) -> tuple[Any, bool]:
-        """(newest item or None, whether it is new since the last take)."""
-        with self._lock:
-            fresh, self._fresh = self._fresh, False
-            return self._item, fresh
-
-    def peek(self) -> Any:
-        with self._lock:
-            return self._item
-
-    @property
-    def has_new(self) -> bool:
-        with self._lock:
-            return self._fresh
-
-
-class MocapSlot:
-    """The mocap hand-over. The zenoh callback put()s each payload as it came, undecoded, with its receive
-    time [clock ns], replacing the one before: a flood of frames costs a copy each, not a decoding. The main
-    loop take()s the newest payload, decodes it and use()s the frame; peek() is (the frame in use, its receive
-    time), None before the first. `dropped` counts payloads replaced before the loop took them."""
-
-    def __init__(self) -> None:
-        self._raw = LatestSlot()
-        self._lock = threading.Lock()  # zenoh may run the callback on more than one thread
-        self._received_ns: int | None = None  # receive time of the newest payload
-        self._used: tuple[MocapFrame, int] | None = None
-
-    @property
-    def dropped(self) -> int:
-        return self._raw.dropped
-
-    def put(self, payload: bytes, recv_ns: int) -> int | None:
-        """Keep payload as the newest; returns the previous payload's receive time (None for the first)."""
-        with self._lock:
-            previous, self._received_ns = self._received_ns, recv_ns
-            self._raw.put((payload, recv_ns))
-        return previous
-
-    def take(self) -> tuple[bytes, int] | None:
-        """(the newest payload, its receive time) when it is new since the last take, else None."""
-        item, fresh = self._raw.take()
-        return item if fresh else None
-
-    @property
-    def has_new(self) -> bool:
-        return self._raw.has_new
-
-    def use(self, frame: MocapFrame, recv_ns: int) -> None:
-        self._used = (frame, recv_ns)
-
-    def peek(self) -> tuple[MocapFrame, int] | None:
-        return self._used
-
-
-class LatencyWindow:
-    """The last `size` durations [us] and their p50 / p99."""
-
-    def __init__(self, size: int) -> None:
-        self._values: collections.deque[float] = collections.deque(maxlen=size)
-
-    def add(self, value_us: float) -> None:
-        self._values.append(value_us)
-
-    def percentiles(self) -> tuple[float | None, float | None]:
-        if not self._values:
-            return None, None
-        p50, p99 = np.percentile(np.fromiter(self._values, dtype=np.float64), [50.0, 99.0])
-        return float(p50), float(p99)
-
-    def __len__(self) -> int:
-        return len(self._values)
 
 
 # --- The process --------------------------------------------------------------------------------------------
@@ -295,6 +200,7 @@ class Agent:
         self._reject_reasons: collections.Counter[str] = collections.Counter()
         self._last_reject = ""
         self._logged_rejects = 0
+        self._rejects_logged_ns = -MALFORMED_LOG_PERIOD_NS  # the last line about them [clock ns]
         # malformed payloads by topic ("mocap", "mission") and the last one's error, logged with the rejects
         self._malformed_by: collections.Counter[str] = collections.Counter()
         self._last_malformed: dict[str, str] = {}
@@ -397,19 +303,28 @@ class Agent:
                 session = zs.session
                 json_enc = zenoh.Encoding.APPLICATION_JSON
                 # express: send at once rather than batch; commands are the latency-critical output.
-                # BLOCK, not DROP: a dropped command leaves the base on the previous setpoint for a whole
-                # period, which the safety layer did not plan for (a HIL flight lost r2's and r4's commands of
-                # one tick at a router under load, and r2 touched an obstacle on the stale setpoint). Ten
-                # ~100-byte messages a second cannot congest a link that works; on a dead one zenoh drops them.
+                # DROP, not BLOCK, on congestion. A blocking publication waits while a link's queue is full,
+                # up to zenoh's wait_before_close (5 s): at the router, for the slowest link it is forwarded
+                # on (the base or plant, recorder, station), with everything else this robot sends waiting
+                # behind it (tests/onboard/test_agent_dead_link.py); on this robot's own dead link, in put(),
+                # which would stall this loop (no watchdog, no status, no stop). A dropped command is
+                # superseded by the next a period later (10 Hz, in every state), and the base brakes on its
+                # own when commands stop (onboard.base's watchdog, the plant's cmd_timeout_s). The price: a
+                # router starved of CPU may drop one (after zenoh's wait_before_drop, 1 ms, with the
+                # priority's batches all queued), and the base keeps the previous setpoint one period more.
                 self._cmd_pub = session.declare_publisher(
                     keys.robot_cmd(fleet, rid),
                     encoding=json_enc,
                     priority=zenoh.Priority.REAL_TIME,
-                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    congestion_control=zenoh.CongestionControl.DROP,
                     express=True,
                 )
+                # Statuses drop for the same reason: the next comes within 0.2 s (5 Hz, and on each change).
                 self._status_pub = session.declare_publisher(
-                    keys.robot_status(fleet, rid), encoding=json_enc, express=True
+                    keys.robot_status(fleet, rid),
+                    encoding=json_enc,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    express=True,
                 )
                 session.declare_subscriber(keys.mocap(fleet), self._on_mocap)
                 session.declare_subscriber(keys.mission(fleet), self._on_mission)
@@ -484,7 +399,9 @@ class Agent:
         with self._count_lock:
             rejected, last = self.auth_rejected, self._last_reject
             reasons = ", ".join(f"{r} {n}" for r, n in sorted(self._reject_reasons.items()))
-        if rejected > self._logged_rejects:
+        now = self.clock.now_ns()
+        if rejected > self._logged_rejects and now - self._rejects_logged_ns >= MALFORMED_LOG_PERIOD_NS:
+            self._rejects_logged_ns = now  # the first at once, then at most one line a second, as malformed
             _log(
                 self.robot.id,
                 f"ignored {rejected - self._logged_rejects} mission command(s) "

@@ -238,9 +238,7 @@ class BaseConfig:
     the centre); wheel_radius_m [m]; max_wheel_speed_radps [rad/s] caps every wheel; port and baud of the
     serial link to the wheel controller."""
 
-    wheel_angles_deg: tuple[float, ...] = checked(
-        ListOf(Num(-360.0, 360.0), min_len=3), (90.0, 210.0, 330.0)
-    )
+    wheel_angles_deg: tuple[float, ...] = checked(ListOf(Num(-360.0, 360.0), min_len=3), (90.0, 210.0, 330.0))
     wheel_radius_m: float = checked(Num(0.0, 0.5, lo_open=True), 0.02)
     centre_distance_m: float = checked(Num(0.0, 2.0, lo_open=True), 0.04)
     max_wheel_speed_radps: float = checked(Num(0.0, 1000.0, lo_open=True), 60.0)
@@ -257,8 +255,10 @@ def _check_base(cfg: BaseConfig, ctx: Ctx, where: str) -> None:
     rows = [(-math.sin(a), math.cos(a), 1.0) for a in angles]
 
     def det(a: tuple[float, ...], b: tuple[float, ...], c: tuple[float, ...]) -> float:
-        return a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (
-            b[0] * c[1] - b[1] * c[0]
+        return (
+            a[0] * (b[1] * c[2] - b[2] * c[1])
+            - a[1] * (b[0] * c[2] - b[2] * c[0])
+            + a[2] * (b[0] * c[1] - b[1] * c[0])
         )
 
     if all(abs(det(*rows_3)) < 1e-6 for rows_3 in itertools.combinations(rows, 3)):

@@ -146,11 +146,12 @@ class Observer:
             s.liveliness().declare_subscriber(keys.alive_all(fleet), self._on_alive, history=True),
         ]
         self._control = s.declare_publisher(keys.plant_control(fleet))
-        # as the ground station's own mission publisher: reliable, never dropped, top priority, not batched
+        # as the ground station's own mission publisher (ground.station.mission_publisher): reliable, top
+        # priority, not batched, dropped rather than blocking on a congested link; the e-stop is re-sent
         self._mission = s.declare_publisher(
             keys.mission(fleet),
             reliability=zenoh.Reliability.RELIABLE,
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )

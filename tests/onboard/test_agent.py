@@ -21,7 +21,7 @@ import pytest
 import zenoh
 
 from onboard import keys, protocol, spec
-from onboard.agent import ALIVE_ROLE, LatencyWindow, LatestSlot
+from onboard.agent import ALIVE_ROLE
 from onboard.bench_onboard import (
     TICK_STAGES,
     agent_zenoh_config,
@@ -39,6 +39,7 @@ from onboard.model import PolicyModel, file_sha256
 from onboard.observation import build_observation
 from onboard.protocol import MissionSigner, MocapBody, MocapFrame, RobotCommand, RobotStatus
 from onboard.safety import KIND_CODES
+from onboard.slots import LatencyWindow, LatestSlot
 from tests.conftest import REPO_ROOT, free_port, wait_until
 from tests.messages import At, mocap_frame
 

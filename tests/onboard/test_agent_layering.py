@@ -12,11 +12,13 @@ from tests.test_layering import import_with_blocked, imports_in, root
 
 AGENT_MODULES = (
     "onboard.agent",
+    "onboard.slots",
     "onboard.controller",
     "onboard.state",
     "onboard.safety",
     "onboard.bench_onboard",
     "onboard.messages",
+    "onboard.wire_schemas",
     "onboard.auth",
     "onboard.protocol",
 )

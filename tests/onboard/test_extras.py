@@ -22,7 +22,19 @@ from onboard.extras import EXTRA_OF_MODULE, extra_for, install_command, missing_
 
 ROOT = Path(__file__).resolve().parents[2]
 # What `pip install '.[onboard]'` leaves out (mcap brings zstandard and lz4).
-BLOCKED = ("scipy", "pymunk", "mcap", "zstandard", "lz4", "matplotlib", "rich", "torch", "onnx", "pettingzoo", "gymnasium")
+BLOCKED = (
+    "scipy",
+    "pymunk",
+    "mcap",
+    "zstandard",
+    "lz4",
+    "matplotlib",
+    "rich",
+    "torch",
+    "onnx",
+    "pettingzoo",
+    "gymnasium",
+)
 
 SITECUSTOMIZE = textwrap.dedent(
     f"""\
@@ -72,6 +84,9 @@ RUN_WITHOUT_EXTRAS = [
     (("eval",), ("--policy", "nodrl", "--episodes", "1", "--seeds", "1", "--speeds", "0")),
     (("bench", "env"), ("--batches", "1", "--seconds", "0.1")),
     (("study", "calibrate"), CALIBRATE_ONE_PRESET),
+    (("study", "table1"), ("--episodes", "1", "--seeds", "1", "--out", "{tmp}/t", "--cache", "{tmp}/c")),
+    (("study", "table2"), ("--episodes", "1", "--seeds", "1", "--out", "{tmp}/t", "--cache", "{tmp}/c")),
+    (("study", "fig3"), ("--runs", "{tmp}/runs", "--out", "{tmp}/fig3")),
 ]
 # Commands that need the onboard extra only (every command of the parser is in one of these three lists).
 ONBOARD_ONLY = {

@@ -108,7 +108,9 @@ def test_the_key_made_with_keys_new_where_the_lab_folder_names_it_passes_config_
     hex_lines = [ln for ln in key.read_text(encoding="utf-8").splitlines() if not ln.startswith("#")]
     made_key = bytes.fromhex("".join(hex_lines).strip())
     assert f"sha256 {checked['sha256_prefix']}" in made.stdout  # the key keys new made is the one checked
-    assert checked["bytes"] == 32 and hashlib.sha256(made_key).hexdigest().startswith(checked["sha256_prefix"])
+    assert checked["bytes"] == 32 and hashlib.sha256(made_key).hexdigest().startswith(
+        checked["sha256_prefix"]
+    )
 
 
 def test_without_a_key_config_check_names_the_key_file_to_make(tmp_path):
