@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction, formatter_class: type[argparse.Hel
         description=(
             "Sign each entry of MANIFEST with the fleet key: HMAC-SHA256 over the entry's name, sha256 and\n"
             "ONNX metadata, written as its `signature`. Agents switch only to signed entries. Sign again\n"
-            "after `meca export` adds or replaces an entry."
+            "after `meca export` adds or replaces an entry (or export with --sign-key)."
         ),
         epilog="Example:\n  meca models sign deploy/models/manifest.yaml --fleet deploy/fleet-lab.yaml",
         formatter_class=formatter_class,

@@ -11,19 +11,24 @@ What each role may do, for fleet F (anything else is denied: `default_permission
 
     robot rX  put/delete    meca/F/robot/rX/**           (its commands and statuses)
               token         meca/F/alive/robot/rX        (its liveliness token)
-              subscribe     meca/F/mocap, meca/F/mission, meca/F/robot/rX/**   (and query them)
-    ground    put/delete    meca/F/mocap, meca/F/mission, meca/F/ground/**, meca/F/plant/control
+              subscribe     meca/F/mocap, meca/F/mission, meca/F/model_switch, meca/F/robot/rX/**
+                            (and query them)
+              query         meca/F/model/*               (fetch a model it is told to switch to)
+    ground    put/delete    meca/F/mocap, meca/F/mission, meca/F/model_switch, meca/F/ground/**,
+                            meca/F/plant/control
               token         meca/F/alive/ground/*
+              queryable     meca/F/model/*               (the model server, and its replies)
               subscribe     meca/F/** (also liveliness subscribe and query, and query)
     plant     put/delete    meca/F/plant/mocap_raw, meca/F/plant/truth
               token         meca/F/alive/plant/*
               subscribe     meca/F/robot/*/cmd, meca/F/ground/mission_state, meca/F/plant/control
 
-A robot's certificate therefore cannot publish another robot's commands or statuses, a mocap frame or a
-mission command; a certificate with a name not listed here connects (the CA signed it) but can neither publish
-nor subscribe. The router only filters what passes through it: processes that talk to each other without it
-(zenoh peers on one host, loopback) are not covered, which is why mission commands are signed
-(onboard/auth.py).
+A robot's certificate therefore cannot publish another robot's commands or statuses, a mocap frame, a
+mission command or a model switch order, nor serve a model (it may neither declare a queryable nor reply); a
+certificate with a name not listed here connects (the CA signed it) but can neither publish nor subscribe.
+The router only filters what passes through it: processes that talk to each other without it (zenoh peers on
+one host, loopback) are not covered, which is why mission commands, switch orders and model entries are signed
+(onboard/auth.py, onboard/model_auth.py).
 
 Zenoh applies a rule on one side of the router: `ingress` on what a client sends to it, `egress` on what it
 forwards to a client. A publication needs both: ingress `put` from the publisher, egress `put` to each
@@ -76,6 +81,16 @@ ALL_MESSAGES = (
     "liveliness_query",
     "declare_liveliness_subscriber",
 )
+
+
+def all_models(fleet: str) -> str:
+    """onboard.model_auth.all_models, kept here so that this module needs the standard library only."""
+    return f"{keys.ROOT}/{keys.check_id(fleet, 'fleet id')}/model/*"
+
+
+def model_switch(fleet: str) -> str:
+    """onboard.model_auth.model_switch (the same reason)."""
+    return f"{keys.ROOT}/{keys.check_id(fleet, 'fleet id')}/model_switch"
 
 
 @dataclass(frozen=True)
@@ -136,7 +151,7 @@ def _rules_of(fleet: str, s: Subject) -> list[dict[str, Any]]:
     f = f"{keys.ROOT}/{fleet}"
     if s.role == ROBOT:
         own = f"{f}/robot/{s.node}/**"
-        heard = [keys.mocap(fleet), keys.mission(fleet), own]
+        heard = [keys.mocap(fleet), keys.mission(fleet), model_switch(fleet), own]
         return [
             _rule(f"robot-{s.node}-publish", ("put", "delete"), "ingress", [own]),
             _rule(
@@ -144,6 +159,8 @@ def _rules_of(fleet: str, s: Subject) -> list[dict[str, Any]]:
             ),
             _rule(f"robot-{s.node}-subscribe", ("declare_subscriber", "query"), "ingress", heard),
             _rule(f"robot-{s.node}-receive", DATA_OUT, "egress", heard),
+            _rule(f"robot-{s.node}-fetch", ("query",), "ingress", [all_models(fleet)]),
+            _rule(f"robot-{s.node}-models", ("reply",), "egress", [all_models(fleet)]),
             _rule(f"robot-{s.node}-listeners", ("declare_subscriber",), "egress", [keys.all_under(fleet)]),
         ]
     if s.role == GROUND:
@@ -152,9 +169,16 @@ def _rules_of(fleet: str, s: Subject) -> list[dict[str, Any]]:
                 "ground-publish",
                 ("put", "delete"),
                 "ingress",
-                [keys.mocap(fleet), keys.mission(fleet), f"{f}/ground/**", keys.plant_control(fleet)],
+                [
+                    keys.mocap(fleet),
+                    keys.mission(fleet),
+                    model_switch(fleet),
+                    f"{f}/ground/**",
+                    keys.plant_control(fleet),
+                ],
             ),
             _rule("ground-token", ("liveliness_token",), "ingress", [keys.alive_role(fleet, GROUND)]),
+            _rule("ground-serve", ("declare_queryable", "reply"), "ingress", [all_models(fleet)]),
             _rule(
                 "ground-subscribe",
                 ("declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"),

@@ -6,11 +6,12 @@ Flow (onboard.model_auth has the keys and signatures):
                                fleet); one not naming this robot (robots non-empty) is ignored
     main loop (`poll`)         refuses an order while a mission is active (ARMED, RUNNING or HOLD: one log
                                line, nothing fetched); else starts one fetch thread
-    fetch thread               a zenoh get on meca/<fleet>/model/<sha256>; of the replies, the first whose
-                               bytes have the ordered sha256 and whose ModelEntry (the attachment) is the
-                               ordered one, signed under the fleet key; the file is written to the model
-                               folder and loaded as a PolicyModel (onboard.model's checks of the metadata
-                               against onboard.spec), whose ONNX metadata must equal the signed entry's
+    fetch thread               a zenoh get on meca/<fleet>/model/<sha256>; of the replies, the first not
+                               above the size cap (MAX_MODEL_BYTES) whose bytes have the ordered sha256
+                               and whose ModelEntry (the attachment) is the ordered one, signed under the
+                               fleet key; the file is written to the model folder and loaded as a
+                               PolicyModel (onboard.model's checks of the metadata against onboard.spec),
+                               whose ONNX metadata must equal the signed entry's
     main loop (`poll`)         swaps the checked model in when still no mission is active and records it as
                                the folder's current model; any failure: one line, the running model stays
 
@@ -41,6 +42,7 @@ from onboard.model_auth import SwitchVerifier, check_entry, model_key, model_swi
 
 ACTIVE_STATES = (state.ARMED, state.RUNNING, state.HOLD)  # a mission is active: no model switch
 FETCH_TIMEOUT_S = 10.0  # a model server's answer [s, wall time]
+MAX_MODEL_BYTES = 64 * 1024 * 1024  # a served model above this is refused before it is copied or hashed
 CURRENT = "current"
 REJECT_LOG_PERIOD_S = 1.0  # at most one line a second about orders that failed verification
 
@@ -136,10 +138,16 @@ def load_stored(store: ModelStore, sha256: str, key: bytes) -> tuple[PolicyModel
 
 
 def fetch(
-    session: Any, fleet: str, switch: ModelSwitch, key: bytes, timeout_s: float
+    session: Any,
+    fleet: str,
+    switch: ModelSwitch,
+    key: bytes,
+    timeout_s: float,
+    max_bytes: int = MAX_MODEL_BYTES,
 ) -> tuple[bytes, ModelEntry]:
     """The ordered model's bytes and signed entry from a model server; ModelError naming why when no reply
-    has both right (the last reply's reason, or that none came)."""
+    has both right (the last reply's reason, or that none came). A reply bigger than max_bytes is refused
+    by its length, before its bytes are copied out of zenoh or hashed."""
     import zenoh
 
     replies = session.get(
@@ -151,6 +159,11 @@ def fetch(
             why = f"the model server refused: {reply.err.payload.to_string()[:160]}"
             continue
         sample = reply.ok
+        size = len(sample.payload)
+        if size > max_bytes:
+            cap = f"{max_bytes} bytes ({max_bytes / 2**20:.1f} MiB)"
+            why = f"the model served is {size} bytes, above the cap of {cap}"
+            continue
         data = sample.payload.to_bytes()
         try:
             if sample.attachment is None:
@@ -176,7 +189,8 @@ class ModelSwitcher:
     """An agent's model switching (module docstring). `initial` picks the model to start with; `start`
     declares the switch subscriber on the agent's session; `poll` (the agent's main loop, each pass) returns
     a checked PolicyModel to swap in, else None. folder: the model folder (None: `default_model_dir`); log:
-    one line to the agent's log (None: stderr, as the agent writes its lines)."""
+    one line to the agent's log (None: stderr, as the agent writes its lines); max_model_bytes: the size cap
+    of a fetched model."""
 
     def __init__(
         self,
@@ -187,11 +201,15 @@ class ModelSwitcher:
         clock: Clock,
         log: Callable[[str], None] | None = None,
         fetch_timeout_s: float = FETCH_TIMEOUT_S,
+        max_model_bytes: int = MAX_MODEL_BYTES,
     ) -> None:
+        if max_model_bytes <= 0:
+            raise ConfigError(f"model size cap: expected a positive number of bytes, got {max_model_bytes}")
         self.fleet, self.robot_id, self._key = fleet, robot_id, key
         self.store = ModelStore(folder or default_model_dir(fleet, robot_id))
         self._log = log or self._stderr
         self.fetch_timeout_s = fetch_timeout_s
+        self.max_model_bytes = max_model_bytes
         # orders signed before this process started are refused (a restart forgets the senders' seqs)
         self.verifier = SwitchVerifier(key, fleet, clock=clock.now_ns, not_before_ns=clock.now_ns())
         self._lock = threading.Lock()
@@ -311,7 +329,9 @@ class ModelSwitcher:
     def _fetch(self, s: ModelSwitch) -> None:  # the fetch thread
         model, why = None, ""
         try:
-            data, entry = fetch(self._session, self.fleet, s, self._key, self.fetch_timeout_s)
+            data, entry = fetch(
+                self._session, self.fleet, s, self._key, self.fetch_timeout_s, self.max_model_bytes
+            )
             path = self.store.save(data, entry)
             try:
                 model = PolicyModel(path)

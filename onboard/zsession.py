@@ -43,6 +43,9 @@ import zenoh
 from onboard.errors import ConfigError
 
 FORK_EXIT_CODE = 70  # EX_SOFTWARE
+WAIT_LOG_FIRST_S = 2.0  # a session not open after this long says it waits for its router, then each period
+WAIT_LOG_PERIOD_S = 30.0
+CONNECT_DEBUG = "zenoh::net::runtime::orchestrator=debug"  # RUST_LOG: zenoh's reason for each failed connect
 LOOPBACK_HOST = "127.0.0.1"
 
 _fork_guard_installed = False
@@ -142,6 +145,31 @@ def _install_fork_guard() -> None:
         _fork_guard_installed = True
 
 
+def _say_waiting(config: zenoh.Config, opened: threading.Event) -> None:
+    """While zenoh.open blocks (a client whose connect timeout is -1 waits for its router, and zenoh gives
+    the caller no reason when a connect fails: refused, or a TLS certificate the router does not accept), one
+    line after WAIT_LOG_FIRST_S, then one each WAIT_LOG_PERIOD_S."""
+    wait_s = WAIT_LOG_FIRST_S
+    while not opened.wait(wait_s):
+        try:
+            endpoints = ", ".join(_endpoints(json.loads(config.get_json("connect/endpoints")))) or "none"
+        except (zenoh.ZError, ValueError):
+            endpoints = "(unreadable)"
+        sys.stderr.write(
+            f"meca: waiting for the zenoh router at {endpoints}: no session yet (the router is down or "
+            f"unreachable, or refuses this process's TLS certificate; RUST_LOG={CONNECT_DEBUG} logs why)\n"
+        )
+        sys.stderr.flush()
+        wait_s = WAIT_LOG_PERIOD_S
+
+
+def _endpoints(value: Any) -> list[str]:
+    """connect/endpoints: a list, or a mapping per mode (router, peer, client) of lists."""
+    if isinstance(value, dict):
+        return [e for v in value.values() for e in _endpoints(v)]
+    return [str(e) for e in value] if isinstance(value, list) else []
+
+
 class ZenohSession:
     """An open zenoh session (`session`) and a `stop` event set by SIGINT/SIGTERM; a context manager.
 
@@ -155,10 +183,16 @@ class ZenohSession:
         _install_fork_guard()
         self.stop = threading.Event()
         self._previous: dict[int, Any] = {}
+        if os.environ.get("RUST_LOG"):
+            zenoh.try_init_log_from_env()  # zenoh's own log, on stderr (e.g. CONNECT_DEBUG)
+        opened = threading.Event()
+        threading.Thread(target=_say_waiting, args=(config, opened), name="zenoh-wait", daemon=True).start()
         try:
             self.session: zenoh.Session = zenoh.open(config)
         except zenoh.ZError as exc:
             raise ConfigError(f"cannot open zenoh session: {_one_line(exc)}") from None
+        finally:
+            opened.set()
         _session_opened = True
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 DEFAULT_MANIFEST = "deploy/models/manifest.yaml"
 
@@ -65,7 +66,9 @@ def register(sub: argparse._SubParsersAction, formatter_class: type) -> None:
         epilog=(
             "example:\n"
             "  meca export runs/meca-s04/checkpoint.pt -o deploy/models/meca-s04.onnx\n"
-            "  meca export ckpt.pt -o /tmp/m.onnx --manifest /tmp/manifest.yaml --name trial --pads 5 2 2"
+            "  meca export ckpt.pt -o /tmp/m.onnx --manifest /tmp/manifest.yaml --name trial --pads 5 2 2\n"
+            "  meca export ckpt.pt -o LAB/models/trial.onnx --manifest LAB/models/manifest.yaml \\\n"
+            "      --sign-key LAB/keys/fleet.key"
         ),
     )
     p.add_argument("checkpoint", help="checkpoint file written by the trainer")
@@ -77,6 +80,12 @@ def register(sub: argparse._SubParsersAction, formatter_class: type) -> None:
         "--no-manifest", action="store_true", help="write the model only, leave any manifest alone"
     )
     p.add_argument("--name", help="manifest entry name (default: the output file's stem)")
+    p.add_argument(
+        "--sign-key",
+        metavar="FILE",
+        help="fleet key file (hex, as auth.key_file): sign the entry written, so that agents may switch to\n"
+        "it without `meca models sign`",
+    )
     p.add_argument(
         "--pads",
         nargs=3,
@@ -148,12 +157,15 @@ def _bench_train(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from onboard.errors import ConfigError
 
     if not Path(args.checkpoint).is_file():  # before importing torch: a typo should fail fast
         raise ConfigError(f"{args.checkpoint}: no such checkpoint file")
+    sign_key = None
+    if args.sign_key is not None:
+        if args.no_manifest:
+            raise ConfigError("--sign-key signs the manifest entry: it cannot go with --no-manifest")
+        sign_key = _read_sign_key(Path(args.sign_key))
     from training.export import export_checkpoint
 
     pads = None
@@ -161,7 +173,13 @@ def _export(args: argparse.Namespace) -> int:
         pads = dict(zip(("robots", "targets", "obstacles"), args.pads, strict=True))
     manifest = None if args.no_manifest else args.manifest
     result = export_checkpoint(
-        args.checkpoint, args.output, manifest=manifest, name=args.name, pads=pads, graph=args.graph
+        args.checkpoint,
+        args.output,
+        manifest=manifest,
+        name=args.name,
+        pads=pads,
+        graph=args.graph,
+        sign_key=sign_key,
     )
     if args.json:
         print(
@@ -172,14 +190,32 @@ def _export(args: argparse.Namespace) -> int:
                     "manifest": manifest,
                     "name": None if result.manifest_entry is None else result.manifest_entry["name"],
                     "metadata": result.metadata,
+                    "signed": bool(result.manifest_entry and result.manifest_entry.get("signature")),
                 }
             )
         )
     else:
         print(f"wrote {result.path} (sha256 {result.sha256})")
         if result.manifest_entry is not None:
-            print(f"listed as '{result.manifest_entry['name']}' in {manifest}")
+            signed = ", signed" if result.manifest_entry.get("signature") else ""
+            print(f"listed as '{result.manifest_entry['name']}' in {manifest}{signed}")
     return 0
+
+
+def _read_sign_key(path: Path) -> bytes:
+    """The fleet key of --sign-key FILE, read and checked as auth.key_file is (onboard.config)."""
+    from onboard.config import _parse_key, check_private
+    from onboard.errors import ConfigError
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        why = getattr(exc, "strerror", None) or "not a UTF-8 text file"
+        raise ConfigError(f"--sign-key: cannot read {path}: {why}") from None
+    origin = f"{path} (--sign-key)"
+    key = _parse_key(text, origin)
+    check_private(path, key, origin)
+    return key
 
 
 def _bench_actor(args: argparse.Namespace) -> int:

@@ -259,9 +259,15 @@ def _verify_same_function(fused: nn.Module, reference: nn.Module, pads: Mapping[
 
 
 def update_manifest(
-    manifest: str | os.PathLike, name: str, model_path: str | os.PathLike, metadata: Mapping[str, str]
+    manifest: str | os.PathLike,
+    name: str,
+    model_path: str | os.PathLike,
+    metadata: Mapping[str, str],
+    sign_key: bytes | None = None,
 ) -> dict[str, Any]:
-    """Add or replace (by name) the entry of `model_path` in `manifest`; create the manifest if needed."""
+    """Add or replace (by name) the entry of `model_path` in `manifest`; create the manifest if needed.
+    With sign_key (the fleet key), the entry carries its signature (onboard.model_auth.entry_mac), as
+    `meca models sign` would write it; the other entries are left as they are."""
     import yaml
 
     manifest, model_path = Path(manifest), Path(model_path)
@@ -274,6 +280,14 @@ def update_manifest(
         "arch": metadata.get("arch", "unknown"),
         "metadata": dict(metadata),
     }
+    if sign_key is not None:
+        from onboard.messages import WireError
+        from onboard.model_auth import entry_mac, entry_of
+
+        try:
+            entry["signature"] = entry_mac(entry_of(entry), sign_key)
+        except WireError as exc:
+            raise ConfigError(f"{manifest}: entry {name!r} cannot be signed: {exc}") from None
     models = [m for m in models if m.get("name") != name] + [entry]
     text = _MANIFEST_HEADER + yaml.safe_dump({"models": models}, sort_keys=False, width=120)
     manifest.parent.mkdir(parents=True, exist_ok=True)
@@ -314,8 +328,10 @@ def export_checkpoint(
     name: str | None = None,
     pads: Mapping[str, int] | None = None,
     graph: str = "auto",
+    sign_key: bytes | None = None,
 ) -> ExportResult:
-    """`meca export`: the checkpoint's actor to `out`, listed in `manifest` as `name` (default: file stem)."""
+    """`meca export`: the checkpoint's actor to `out`, listed in `manifest` as `name` (default: file stem),
+    the entry signed with sign_key when given."""
     from training.checkpoint import actor_from_checkpoint, load_checkpoint
 
     ckpt = load_checkpoint(checkpoint)
@@ -332,5 +348,5 @@ def export_checkpoint(
     )
     entry = None
     if manifest is not None:
-        entry = update_manifest(manifest, name or Path(out).stem, out, meta)
+        entry = update_manifest(manifest, name or Path(out).stem, out, meta, sign_key)
     return ExportResult(Path(out), file_sha256(out), meta, entry)

@@ -379,3 +379,101 @@ def test_a_lab_certificate_with_an_unknown_name_connects_but_is_neither_heard_no
     assert [s for s in at_unknown.samples if b"forged" not in s[1]] == []
     assert not [k for k, _ in at_ground.samples if "/r9/" in k or k.endswith("/r9")]
     _undeclare(token, *subs)
+
+
+# --- Model distribution under the router ------------------------------------------------------------------------
+
+MODEL_SWITCH = "meca/demo/model_switch"
+
+
+def test_model_keys_are_model_auths_and_robots_may_neither_serve_nor_order():
+    from onboard import model_auth
+
+    assert acl.all_models("demo") == model_auth.all_models("demo")
+    assert acl.model_switch("demo") == model_auth.model_switch("demo") == MODEL_SWITCH
+    ac = acl.router_config(load_fleet(FLEET))["access_control"]
+    rules = {r["id"]: r for r in ac["rules"]}
+    (r1,) = [p for p in ac["policies"] if p["id"] == "robot-r1"]
+    ingress = [rules[rid] for rid in r1["rules"] if rules[rid]["flows"] == ["ingress"]]
+    assert not [r for r in ingress if "declare_queryable" in r["messages"] or "reply" in r["messages"]]
+    assert not [r for r in ingress if "put" in r["messages"] and MODEL_SWITCH in r["key_exprs"]]
+    assert [r["key_exprs"] for r in ingress if r["messages"] == ["query"]] == [["meca/demo/model/*"]]
+
+
+def _served_model(folder: Path) -> tuple[Path, bytes, str]:
+    """A manifest of one entry signed with the fleet key, its file, and the entry's sha256."""
+    import hashlib
+
+    import yaml
+
+    from onboard.config import fleet_key
+    from onboard.model_auth import sign_manifest
+
+    data = b"model bytes " * 1000  # the server and the fetch check bytes and signature, not ONNX
+    sha = hashlib.sha256(data).hexdigest()
+    folder.mkdir(exist_ok=True)
+    (folder / "m.onnx").write_bytes(data)
+    manifest = folder / "manifest.yaml"
+    entry = {"name": "policy_m", "file": "m.onnx", "sha256": sha, "metadata": {"arch": "rg"}}
+    manifest.write_text(yaml.safe_dump({"models": [entry]}), encoding="utf-8")
+    sign_manifest(manifest, fleet_key(load_fleet(FLEET), allow_dev=True))
+    return manifest, data, sha
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(30)
+def test_r1_fetches_a_model_from_the_ground_server_and_hears_its_switch_orders(connect, tmp_path):
+    from ground.model_server import ModelServer
+    from onboard.config import fleet_key
+    from onboard.messages import ModelSwitch
+    from onboard.model_fetch import fetch
+
+    ground, r1 = connect("ground"), connect("r1")
+    manifest, data, sha = _served_model(tmp_path / "models")
+    server = ModelServer(ground, "demo", manifest, lambda line: None)
+    key = fleet_key(load_fleet(FLEET), allow_dev=True)
+    order = ModelSwitch(1, 0, "demo", "op", (), "policy_m", sha)
+
+    def fetched() -> bool:
+        try:
+            return fetch(r1, "demo", order, key, timeout_s=1.0)[0] == data
+        except Exception:  # noqa: BLE001 - the queryable may not be routed to r1 yet
+            return False
+
+    assert wait_until(fetched, timeout_s=10.0)
+    assert server.served >= 1
+    at_r1 = Heard()
+    sub = r1.declare_subscriber(MODEL_SWITCH, at_r1)
+    pub = ground.declare_publisher(MODEL_SWITCH)
+    assert _delivered(at_r1, MODEL_SWITCH, b"order", lambda: pub.put(b"order"))
+    _undeclare(sub)
+    server.close()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(30)
+def test_r1_cannot_send_a_switch_order_to_r2_nor_answer_its_model_queries(connect):
+    ground, r2, r1 = connect("ground"), connect("r2"), connect("r1")
+    at_r2, at_ground = Heard(), Heard()
+    subs = [r2.declare_subscriber(MODEL_SWITCH, at_r2), ground.declare_subscriber("meca/demo/**", at_ground)]
+    forged = r1.declare_publisher(MODEL_SWITCH)
+    rogue = r1.declare_queryable("meca/demo/model/*", lambda q: q.reply(str(q.key_expr), b"forged"))
+    honest = ground.declare_queryable("meca/demo/model/*", lambda q: q.reply(str(q.key_expr), b"served"))
+    order = ground.declare_publisher(MODEL_SWITCH)
+
+    def send() -> None:
+        forged.put(b"forged")
+        r1.put(MODEL_SWITCH, b"forged")
+        order.put(b"after")  # the positive control: the ground's order reaches r2
+
+    assert _delivered(at_r2, MODEL_SWITCH, b"after", send)
+
+    def answers() -> list[bytes]:
+        return [r.ok.payload.to_bytes() for r in r2.get("meca/demo/model/" + "a" * 64, timeout=1.0) if r.ok]
+
+    assert wait_until(lambda: b"served" in answers(), timeout_s=10.0)
+    send()
+    time.sleep(NEGATIVE_WAIT_S)
+    assert at_r2.forged() == [] and at_ground.forged() == []
+    assert b"forged" not in answers()
+    _undeclare(rogue, honest, *subs)

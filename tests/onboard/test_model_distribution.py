@@ -362,3 +362,46 @@ def test_a_model_not_in_the_manifest_a_model_for_another_spec_and_an_armed_robot
     wait_log(log, r"policy_b.*refused: a mission is ARMED; still running a.onnx")
     time.sleep(0.5)
     assert statuses.sha("r1") == sha_a and server.served == 1  # only bad_spec was fetched
+
+
+def test_a_served_model_above_the_size_cap_is_refused_in_one_line_and_the_old_model_stays(
+    models, tmp_path, hub
+):
+    key = bytes(range(1, 33))
+    sign_manifest(models.manifest, key)
+    server = ModelServer(hub.session, FLEET, models.manifest, lambda line: None)
+    agent = client_session(hub.port)
+    size_b = models.b.stat().st_size
+    lines: list[str] = []
+    wake = threading.Event()
+    running = PolicyModel(models.a)
+    try:
+        for cap, sender in ((size_b - 1, "op1"), (size_b, "op2")):  # one byte short, then exactly its size
+            switcher = ModelSwitcher(
+                FLEET, "r1", key, tmp_path / "store", RealClock(), lines.append, max_model_bytes=cap
+            )
+            switcher.start(agent.session, wake)
+            lines.clear()
+            order = SwitchSigner(key, FLEET, sender=sender).sign("policy_b", models.sha(models.b))
+            switcher.offer(order)
+            swapped: list[PolicyModel | None] = []
+
+            def done(s=switcher, got=swapped) -> bool:
+                got.append(s.poll("IDLE", running))
+                return got[-1] is not None or any("refused" in line for line in lines)
+
+            assert wait_until(done, timeout_s=20.0), lines
+            switcher.close()
+            if cap < size_b:
+                assert swapped[-1] is None and len(lines) == 1, lines
+                assert f"is {size_b} bytes, above the cap of {size_b - 1} bytes" in lines[0], lines
+                assert lines[0].endswith("; still running a.onnx"), lines
+                assert not (tmp_path / "store").exists()
+                assert server.served >= 1  # the server answered; the agent refused the reply by its size
+        assert swapped[-1] is not None and swapped[-1].sha256 == models.sha(models.b), lines
+        assert (tmp_path / "store" / "current").read_text().strip() == models.sha(models.b)
+    finally:
+        agent.close()
+        server.close()
+    with pytest.raises(Exception, match="positive number of bytes"):
+        ModelSwitcher(FLEET, "r1", key, tmp_path / "s", RealClock(), lines.append, max_model_bytes=0)

@@ -177,6 +177,51 @@ def test_manifest_lists_the_file_with_its_sha256_and_replaces_by_name(exported, 
     assert PolicyModel(path, manifest=manifest).manifest_entry["name"] == "second"
 
 
+SIGN_KEY = bytes(range(1, 33))
+
+
+def test_a_manifest_entry_written_with_a_sign_key_verifies_and_the_others_are_kept(exported, tmp_path):
+    from onboard.messages import AuthError
+    from onboard.model_auth import check_entry, entry_of
+
+    _, path = exported
+    manifest = tmp_path / "models" / "manifest.yaml"
+    meta = {p.key: p.value for p in onnx.load(path).metadata_props}
+    update_manifest(manifest, "plain", path, meta)
+    update_manifest(manifest, "signed", path, meta, sign_key=SIGN_KEY)
+    plain, signed = load_manifest(manifest)
+    assert "signature" not in plain
+    check_entry(entry_of(signed), SIGN_KEY)
+    with pytest.raises(AuthError, match="bad signature"):
+        check_entry(entry_of(signed), bytes(32))
+    with pytest.raises(AuthError, match="not signed"):
+        check_entry(entry_of(plain), SIGN_KEY)
+
+
+def test_meca_export_refuses_a_bad_sign_key_in_one_line_before_exporting(tmp_path):
+    ckpt, out = tmp_path / "ckpt.pt", tmp_path / "m.onnx"
+    ckpt.write_bytes(b"not read: the key is checked first")
+    key = tmp_path / "fleet.key"
+    cases = [
+        ([], "cannot read"),
+        (["--no-manifest"], "cannot go with --no-manifest"),
+    ]
+    for extra, expect in cases:
+        run = subprocess.run(
+            [sys.executable, "-m", "onboard", "export", str(ckpt), "-o", str(out), "--sign-key", str(key), *extra],
+            capture_output=True, text=True, cwd=REPO, timeout=60,
+        )  # fmt: skip
+        assert run.returncode == 2 and run.stderr.count("\n") == 1 and expect in run.stderr, run.stderr
+    key.write_text("00" * 32 + "\n")
+    key.chmod(0o644)
+    run = subprocess.run(
+        [sys.executable, "-m", "onboard", "export", str(ckpt), "-o", str(out), "--sign-key", str(key)],
+        capture_output=True, text=True, cwd=REPO, timeout=60,
+    )  # fmt: skip
+    assert run.returncode == 2 and run.stderr.count("\n") == 1 and "chmod 600" in run.stderr, run.stderr
+    assert not out.exists()
+
+
 def one_line_error(excinfo) -> str:
     text = str(excinfo.value)
     assert "\n" not in text
@@ -298,14 +343,24 @@ def test_meca_export_writes_model_and_manifest_end_to_end(tmp_path):
     )
     out, manifest = tmp_path / "models" / "policy.onnx", tmp_path / "models" / "manifest.yaml"
     cmd = [sys.executable, "-m", "onboard", "export", str(ckpt), "-o", str(out), "--manifest", str(manifest)]
+    key = tmp_path / "fleet.key"
+    key.write_text("# fleet key\n" + SIGN_KEY.hex() + "\n")
+    key.chmod(0o600)
     proc = subprocess.run(
-        [*cmd, "--name", "trial", "--json"], capture_output=True, text=True, cwd=REPO, timeout=120
+        [*cmd, "--name", "trial", "--json", "--sign-key", str(key)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert result["sha256"] == hashlib.sha256(out.read_bytes()).hexdigest()
+    assert result["sha256"] == hashlib.sha256(out.read_bytes()).hexdigest() and result["signed"] is True
     [entry] = yaml.safe_load(manifest.read_text())["models"]
     assert entry["name"] == "trial" and entry["file"] == "policy.onnx" and entry["sha256"] == result["sha256"]
+    from onboard.model_auth import check_entry, entry_of
+
+    check_entry(entry_of(entry), SIGN_KEY)  # what an agent checks before switching to it
     model = PolicyModel(out, manifest=manifest)
     assert model.metadata["train_config_sha256"] == canonical_sha256(train_config)
     obs = example_inputs(3, PADS, seed=6)
