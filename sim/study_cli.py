@@ -98,49 +98,21 @@ def _table(args) -> int:
     import json
 
     from onboard.errors import MecaError
+    from sim.study_commands import cell_progress
     from sim.study_tables import format_markdown, run_table, write_outputs
 
     episodes = args.episodes if args.episodes is not None else (50 if args.quick else 500)
     seeds = args.seeds if args.seeds is not None else (1 if args.quick else 5)
     if episodes < 1 or seeds < 1:
         raise MecaError("--episodes and --seeds must be >= 1")
-    bar = None
-    if sys.stderr.isatty():
-        try:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-            bar = Progress(
-                TextColumn("{task.description}"),
-                BarColumn(),
-                TextColumn("{task.completed}/{task.total}"),
-                TimeRemainingColumn(),
-                transient=True,
-            )
-            bar_task = bar.add_task(args.study_table, total=None)
-            bar.start()
-        except ModuleNotFoundError:
-            bar = None
     t0 = time.perf_counter()
-
-    def progress(done: int, total: int, label: str) -> None:
-        if bar is not None:
-            bar.update(bar_task, completed=done, total=total, description=label)
-        else:
-            print(
-                f"{args.study_table} {done}/{total} cells ({time.perf_counter() - t0:.0f} s) {label}",
-                file=sys.stderr,
-                flush=True,
+    with cell_progress(args.study_table, "cells") as progress:
+        try:
+            data = run_table(
+                args.study_table, args.cache, episodes, seeds, args.models, args.rg, args.force, progress
             )
-
-    try:
-        data = run_table(
-            args.study_table, args.cache, episodes, seeds, args.models, args.rg, args.force, progress
-        )
-    except ValueError as exc:
-        raise MecaError(str(exc)) from None
-    finally:
-        if bar is not None:
-            bar.stop()
+        except ValueError as exc:
+            raise MecaError(str(exc)) from None
     md, js = write_outputs(data, args.out)
     if args.json:
         print(json.dumps(data))

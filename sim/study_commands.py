@@ -2,7 +2,47 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
+import time
+from collections.abc import Callable, Iterator
+
+
+@contextlib.contextmanager
+def cell_progress(name: str, unit: str = "") -> Iterator[Callable[[int, int, str], None]]:
+    """A study's progress callback (done, total, label): a rich bar on a terminal (with rich, of the ground
+    extra), else one line on stderr per call; the bar goes when the block ends."""
+    bar = task = None
+    if sys.stderr.isatty():
+        try:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            bar = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                TextColumn("{task.completed}/{task.total}"),
+                TimeRemainingColumn(),
+                transient=True,
+            )
+            task = bar.add_task(name, total=None)
+            bar.start()
+        except ModuleNotFoundError:
+            bar = None
+    t0 = time.perf_counter()
+    what = f" {unit}" if unit else ""
+
+    def progress(done: int, total: int, label: str) -> None:
+        if bar is not None:
+            bar.update(task, completed=done, total=total, description=label)
+        else:
+            el = time.perf_counter() - t0
+            print(f"{name} {done}/{total}{what} ({el:.0f} s) {label}", file=sys.stderr, flush=True)
+
+    try:
+        yield progress
+    finally:
+        if bar is not None:
+            bar.stop()
 
 
 def register(sub, fmt) -> None:
@@ -58,7 +98,6 @@ def register(sub, fmt) -> None:
 
 def _calibrate(args) -> int:
     import json
-    import time
     from pathlib import Path
 
     from onboard.errors import MecaError
@@ -71,43 +110,13 @@ def _calibrate(args) -> int:
     except ValueError as exc:
         raise MecaError(f"grid: {exc}") from None
     presets = grid.presets()
-    bar = None
-    if sys.stderr.isatty():
+    with cell_progress("calibrate") as progress:
         try:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-            bar = Progress(
-                TextColumn("{task.description}"),
-                BarColumn(),
-                TextColumn("{task.completed}/{task.total}"),
-                TimeRemainingColumn(),
-                transient=True,
-            )
-            bar_task = bar.add_task("calibrate", total=None)
-            bar.start()
-        except ModuleNotFoundError:
-            bar = None
-    t0 = time.perf_counter()
-
-    def progress(done: int, total: int, label: str) -> None:
-        if bar is not None:
-            bar.update(bar_task, completed=done, total=total, description=label)
-        else:
-            el = time.perf_counter() - t0
-            print(f"calibrate {done}/{total} ({el:.0f} s) {label}", file=sys.stderr, flush=True)
-
-    try:
-        data = calibrate(args.out, grid, args.episodes, args.seeds, on_progress=progress)
-    except ValueError as exc:
-        raise MecaError(str(exc)) from None
-    finally:
-        if bar is not None:
-            bar.stop()
-    data["ranking"] = rank(data, [p.name for p in presets], PAPER_NODRL, args.tie_points)
-    try:
-        choice = choose(args.out, data, args.episodes, args.tie_points, on_progress=progress)
-    except ValueError as exc:
-        raise MecaError(str(exc)) from None
+            data = calibrate(args.out, grid, args.episodes, args.seeds, on_progress=progress)
+            data["ranking"] = rank(data, [p.name for p in presets], PAPER_NODRL, args.tie_points)
+            choice = choose(args.out, data, args.episodes, args.tie_points, on_progress=progress)
+        except ValueError as exc:
+            raise MecaError(str(exc)) from None
     out = Path(args.out)
     md = format_markdown(data)
     (out / "calibrate.md").write_text(md + "\n")
