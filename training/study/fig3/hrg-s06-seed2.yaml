@@ -1,0 +1,2 @@
+base: hrg-s06.yaml
+seed: 2
