@@ -549,7 +549,8 @@ class Agent:
         view, why = None, ""
         if item is not None:
             view, why = self.reader.read(item[0], self._frame_velocities)
-            view, why = self.heading.admit(view, why, self.reader.find_ego(item[0]))  # body frame: a yaw
+            if self.heading.body and view is not None:  # a body-frame robot needs its yaw (no search else)
+                view, why = self.heading.admit(view, why, self.reader.find_ego(item[0]))
         ready, reason = self._watchdog(now, self._mocap_age_ns(now, item), view, why)
         heard = (self._last_heartbeat_ns, None if item is None else item[1])
         ready, reason = self.link.check(self.machine.state, now, *heard, ready, reason)  # onboard.link_watch
