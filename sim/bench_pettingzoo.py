@@ -48,17 +48,9 @@ def start_layouts(
 ):
     """The world (float64, batch `episodes`) in which seed `seed` of sim.evaluate.evaluate starts: the same
     VecEnv, reset once. Its episode e is the start of slot e."""
-    from sim.vecenv import VecEnv
+    from sim.evaluate import seed_env
 
-    env = VecEnv(
-        n_envs=episodes,
-        n_robots=n_robots,
-        n_targets=n_targets,
-        n_obstacles=n_obstacles,
-        target_speed=target_speed,
-        seed=10_000 + seed,
-        targets=targets,
-    )
+    env = seed_env(n_robots, n_targets, n_obstacles, target_speed, episodes, seed, targets=targets)
     env.reset()
     return env.world
 

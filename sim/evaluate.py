@@ -137,6 +137,24 @@ def model_preset_warning(policy_spec: str, targets: str | TargetDynamics) -> str
     )
 
 
+def seed_env(
+    n_robots: int, n_targets: int, n_obstacles: int, target_speed: float, episodes: int, seed: int, **options
+):
+    """The batched env of seed `seed` of `evaluate`: one slot per episode, env seed 10000 + seed (so every
+    policy evaluated with a seed starts from the same positions); options: further VecEnv arguments."""
+    from sim.vecenv import VecEnv
+
+    return VecEnv(
+        n_envs=episodes,
+        n_robots=n_robots,
+        n_targets=n_targets,
+        n_obstacles=n_obstacles,
+        target_speed=target_speed,
+        seed=10_000 + seed,
+        **options,
+    )
+
+
 def evaluate(
     policy_spec: str,
     n_robots: int,
@@ -163,21 +181,19 @@ def evaluate(
     escape preset (onboard.targets); paper_pairs: the paper criterion's pairs (sim.vecenv.VecEnv); criterion:
     the test that ends an episode, paper or strict (both rates are reported at that end).
     """
-    from sim.vecenv import VecEnv
-
     succ, succ_s, coll, rets, lens = [], [], [], [], []
     failures: dict[str, int] = {}
     for seed in range(first_seed, first_seed + seeds):
         policy, reset = make_policy(
             policy_spec, n_robots, n_targets, seed, sample, expert_robot_horizon_s, expert_slot_radius
         )
-        env = VecEnv(
-            n_envs=episodes,
-            n_robots=n_robots,
-            n_targets=n_targets,
-            n_obstacles=n_obstacles,
-            target_speed=target_speed,
-            seed=10_000 + seed,
+        env = seed_env(
+            n_robots,
+            n_targets,
+            n_obstacles,
+            target_speed,
+            episodes,
+            seed,
             pads=pads,
             robot_lag_s=robot_lag_s,
             targets=targets,
