@@ -419,14 +419,7 @@ def _replay(args: argparse.Namespace) -> int:
     with open_session(config) as zs:
         print(f"replaying {args.flight} at {args.rate:g}x ({', '.join(topics)}; Ctrl-C to stop)", flush=True)
         stats = replay(zs.session, args.flight, options, clock_from_env(), stop=zs.stop)
-    for w in stats.warnings:
-        print(f"warning: {w}", file=sys.stderr)
-    sent = ", ".join(f"{k} {n}" for k, n in sorted(stats.sent.items())) or "nothing"
-    print(
-        f"sent {stats.total} messages onto fleet {stats.fleet or '?'} in {stats.duration_s:.2f} s ({sent}); "
-        f"latest {stats.max_late_ms:.1f} ms behind schedule"
-        + (f"; {stats.skipped} undecodable skipped" if stats.skipped else "")
-    )
+    _summary(stats, f"sent {stats.total} messages onto fleet {stats.fleet or '?'}")
     return 0
 
 
@@ -473,15 +466,19 @@ def _replay_foxglove(args: argparse.Namespace) -> int:
             wait_for_client=not args.no_wait,
             on_listening=listening,
         )
+    _summary(stats, f"served {stats.total} messages of fleet {stats.fleet}")
+    return 0
+
+
+def _summary(stats, what: str) -> None:
+    """A replay's warnings (stderr) and its one-line summary, `what` first."""
     for w in stats.warnings:
         print(f"warning: {w}", file=sys.stderr)
     sent = ", ".join(f"{k} {n}" for k, n in sorted(stats.sent.items())) or "nothing"
     print(
-        f"served {stats.total} messages of fleet {stats.fleet} in {stats.duration_s:.2f} s ({sent}); "
-        f"latest {stats.max_late_ms:.1f} ms behind schedule"
+        f"{what} in {stats.duration_s:.2f} s ({sent}); latest {stats.max_late_ms:.1f} ms behind schedule"
         + (f"; {stats.skipped} undecodable skipped" if stats.skipped else "")
     )
-    return 0
 
 
 def _export(args: argparse.Namespace) -> int:
