@@ -350,18 +350,26 @@ def test_meca_ground_runs_as_a_process_and_sigterm_ends_it_cleanly(hub, tmp_path
         stderr=subprocess.PIPE,
         text=True,
     )
+    # The printer's "mocap" line comes at its next view update, after the published state shows a rate:
+    # read the output as it comes and send SIGTERM only once that line is out.
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
+    reader.start()
     try:
         watch.wait_state("IDLE", timeout_s=30.0)
-        assert wait_until(lambda: watch.state().mocap_rate_hz is not None, timeout_s=5.0)
+        assert wait_until(lambda: any("mocap" in line for line in lines), timeout_s=10.0), lines
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=10.0)
+        proc.wait(timeout=10.0)
         assert time.monotonic() - t0 < 2.0
+        reader.join(timeout=5.0)
+        err = proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
         watch.close()
+    out = "".join(lines)
     assert proc.returncode == 0, err
     assert "mission - IDLE" in out and "mocap" in out, out
 
