@@ -16,7 +16,9 @@ def register(sub: argparse._SubParsersAction, formatter_class: type) -> None:
         formatter_class=formatter_class,
         description=(
             "Train the actor and critic with MAPPO (paper III-D) through the curriculum of the config,\n"
-            "writing RUN_DIR/checkpoint.pt (periodically and at the end), log.csv and training_curve.png."
+            "writing RUN_DIR/checkpoint.pt (periodically and at the end), log.csv and training_curve.png.\n"
+            "SIGTERM or Ctrl-C stops it after the update in progress, with the checkpoint written; a second\n"
+            "one stops at once. --resume goes on from the checkpoint."
         ),
         epilog=(
             "example:\n"

@@ -304,8 +304,11 @@ class Trainer(PPOMixin, DaggerMixin):
         progress=None,
         time_budget_s: float | None = None,
         scalars=None,
+        stop=None,
     ) -> None:
-        """Run (or continue) the curriculum. `max_updates` and `time_budget_s` stop early (tests, runs in parts).
+        """Run (or continue) the curriculum. `max_updates` and `time_budget_s` stop early (tests, runs in parts);
+        so does `stop`, a callable asked after each update (the CLI's SIGTERM/SIGINT flag). Every way out of the
+        loop writes the checkpoint.
 
         `progress` (a training.progress.StageProgress) hears of stage starts, each update's row and stage ends;
         `scalars` (a training.progress.ScalarLog) gets each row and is flushed at every checkpoint.
@@ -399,6 +402,8 @@ class Trainer(PPOMixin, DaggerMixin):
             if max_updates is not None and done_updates >= max_updates:
                 break
             if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
+                break
+            if stop is not None and stop():
                 break
         self.save(self.run_dir / "checkpoint.pt")
         if scalars is not None:

@@ -48,23 +48,73 @@ def run_train(args) -> int:
     progress = StageProgress()
     t0 = time.time()
     try:
-        trainer.run(
-            max_updates=args.max_updates,
-            progress=progress,
-            time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None,
-            scalars=scalars,
-        )
-    finally:  # an exception or Ctrl-C still ends the bars and writes the queued events
+        with StopOnSignal() as stop:
+            trainer.run(
+                max_updates=args.max_updates,
+                progress=progress,
+                time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None,
+                scalars=scalars,
+                stop=stop,
+            )
+    finally:  # an exception or a second Ctrl-C still ends the bars and writes the queued events
         progress.close()
         if scalars is not None:
             scalars.close()
     plot_curve(run_dir / "log.csv", run_dir / "training_curve.png")
     s = trainer.state
+    how = f"stopped on {stop.asked}" if stop.asked else "stopped"
     print(
-        f"stopped after {time.time() - t0:.0f} s: stage {s.stage}/{len(trainer.cfg.stages)}, "
+        f"{how} after {time.time() - t0:.0f} s: stage {s.stage}/{len(trainer.cfg.stages)}, "
         f"{s.agent_samples} agent-samples, {s.wall_s / 60:.1f} min in total; checkpoint {ckpt}"
     )
     return 0
+
+
+class StopOnSignal:
+    """SIGTERM or SIGINT (Ctrl-C) asks the trainer to stop after the update in progress and write its checkpoint,
+    so `kill`, a scheduler's stop or Ctrl-C loses nothing and `--resume` goes on from there. A second signal
+    stops at once (KeyboardInterrupt), losing what came after the last periodic checkpoint. Called, the object
+    says whether a stop was asked for."""
+
+    SIGNALS = ("SIGTERM", "SIGINT")
+
+    def __init__(self) -> None:
+        self.asked: str | None = None
+        self._old: dict = {}
+
+    def __call__(self) -> bool:
+        return self.asked is not None
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+
+        name = signal.Signals(signum).name
+        if self.asked is not None:
+            raise KeyboardInterrupt(f"second {name}")
+        self.asked = name
+        print(
+            f"{name}: stopping after the update in progress, then writing the checkpoint "
+            "(send it again to stop at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def __enter__(self) -> StopOnSignal:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
+            for name in self.SIGNALS:
+                sig = getattr(signal, name)
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
 
 
 def _tensorboard_dir(args, run_dir: Path) -> Path | None:
