@@ -51,8 +51,20 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
     for module in modules:
-        module.register(sub, _Formatter)
-    # `meca bench <what>` gathers the benchmarks that several packages contribute.
+        if hasattr(module, "register"):
+            module.register(sub, _Formatter)
+    # `meca study <study>` and `meca bench <what>` gather the studies and benchmarks of several packages.
+    studies = [m for m in modules if hasattr(m, "register_study")]
+    if studies:
+        study = sub.add_parser(
+            "study",
+            help="studies that regenerate the documented comparisons (targets' calibration, Tables I/II, Fig. 3)",
+            description="Studies behind docs/results.md; each writes JSON (and a plot) and resumes when rerun.",
+            formatter_class=_Formatter,
+        )
+        study_sub = study.add_subparsers(dest="study", metavar="<study>", required=True)
+        for module in studies:
+            module.register_study(study_sub, _Formatter)
     benches = [m for m in modules if hasattr(m, "register_bench")]
     if benches:
         bench = sub.add_parser(

@@ -45,14 +45,7 @@ def cell_progress(name: str, unit: str = "") -> Iterator[Callable[[int, int, str
             bar.stop()
 
 
-def register(sub, fmt) -> None:
-    st = sub.add_parser(
-        "study",
-        help="studies that regenerate the documented comparisons (calibrate the targets, Tables I/II, Fig. 3)",
-        formatter_class=fmt,
-        description="Studies behind docs/results.md; each writes JSON (and a plot) and resumes when rerun.",
-    )
-    st_sub = st.add_subparsers(dest="study", metavar="<study>", required=True)
+def register_study(st_sub, fmt) -> None:
     c = st_sub.add_parser(
         "calibrate",
         help="sweep target escape presets and score MECA-NODRL against the paper's Tables I and II",

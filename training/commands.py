@@ -1,4 +1,5 @@
-"""`meca train`, `meca export`, `meca bench train` and `meca bench actor`; stdlib-only at import time."""
+"""`meca train`, `meca export`, `meca study attention`, `meca bench train` and `meca bench actor`; stdlib-only at
+import time."""
 
 from __future__ import annotations
 
@@ -104,6 +105,29 @@ def register(sub: argparse._SubParsersAction, formatter_class: type) -> None:
     )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_export)
+
+
+def register_study(st_sub: argparse._SubParsersAction, fmt: type) -> None:
+    a = st_sub.add_parser(
+        "attention",
+        help="where trained RG / HRG actors put the weight of their attention aggregation (needs torch)",
+        formatter_class=fmt,
+        description=(
+            "Fly each run's actor (RUN/final.pt, else RUN/checkpoint.pt, with RUN/train_config.json) greedily\n"
+            "on its own task (its team, its last stage's target speed unless --speed) and print the mean weight\n"
+            "the attention aggregation F1 gives targets, robots and obstacles, over the robot-steps that see at\n"
+            "least two types, and the share of robot-steps where one type holds more than 0.99 of it: a\n"
+            "saturated softmax leaves the actor blind to the other types. Needs the training extra."
+        ),
+        epilog="example:\n  meca study attention training/models/study_fig3/hrg-s06 training/models/study_fig3/rg-s06",
+    )
+    a.add_argument("runs", nargs="+", metavar="RUN", help="run folders")
+    a.add_argument("--episodes", type=int, default=32, help="parallel episodes (default: %(default)s)")
+    a.add_argument("--steps", type=int, default=60, help="policy steps flown (default: %(default)s)")
+    a.add_argument("--seed", type=int, default=7, help="env seed (default: %(default)s)")
+    a.add_argument("--speed", type=float, default=None, help="target max speed (default: the run's last stage)")
+    a.add_argument("--json", action="store_true", help="print one JSON object per run")
+    a.set_defaults(func=_attention)
 
 
 def register_bench(bench_sub: argparse._SubParsersAction, formatter_class: type) -> None:
@@ -282,4 +306,21 @@ def _bench_actor(args: argparse.Namespace) -> int:
                 f"  {r['arch']:4s} hidden {r['hidden']:4d}  threads {r['threads']}  "
                 f"ppo {r['ppo_ms']} / {r['ppo_median_ms']}  movement {mv}"
             )
+    return 0
+
+
+def _attention(args) -> int:
+    from onboard.errors import MecaError
+    from training.attention_probe import format_line, probe  # torch: main() names the extra if it is missing
+
+    if args.episodes < 1 or args.steps < 1:
+        raise MecaError("--episodes and --steps must be >= 1")
+    for run in args.runs:
+        if not (Path(run) / "train_config.json").is_file():
+            raise MecaError(f"{run}: no train_config.json (not a run folder)")
+        try:
+            r = probe(run, args.episodes, args.steps, args.seed, args.speed)
+        except FileNotFoundError as exc:
+            raise MecaError(str(exc)) from None
+        print(json.dumps(r) if args.json else format_line(r), flush=True)
     return 0

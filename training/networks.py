@@ -360,10 +360,7 @@ class Actor(nn.Module):
             h = self.gat_all(q, keys, mask).squeeze(-2)
             total = [h, e_s]
         else:
-            h_types = torch.cat([self.gat_a(q, e_t, tm), self.gat_r(q, e_r, rm), self.gat_b(q, e_o, om)], -2)
-            # Attention aggregation: alpha^{h.} = softmax over types of F1(e_s || h.), visible types only.
-            visible = torch.stack([_any(tm), _any(rm), _any(om)], dim=-1)  # (M, 3)
-            alpha = masked_softmax(self.F1(e_s, h_types), visible)
+            h_types, alpha, _ = self._type_graphs(q, e_s, e_t, e_r, e_o, tm, rm, om)
             h = weighted_sum(alpha, h_types)  # h = alpha^{ha} h^a + alpha^{hr} h^r + alpha^{hb} h^b
             total = [h, e_s]
         pred = None
@@ -378,7 +375,29 @@ class Actor(nn.Module):
         h_e = self.fc_env(torch.cat(total, dim=-1))
         return ActorOutputs(self.policy_head(h_e), h_e, pred)
 
+    def type_weights(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The attention aggregation's weights alpha^{ha}, alpha^{hr}, alpha^{hb} (targets, robots, obstacles)
+        and which of the three types are visible, each (..., 3); for archs rg and hrg (`meca study
+        attention` reads them: a softmax that puts all weight on one type leaves the actor blind to the
+        others and passes them no gradient)."""
+        if self.config.arch == "gat":
+            raise ValueError("arch 'gat' has no attention aggregation (one graph over every entity)")
+        lead, flat = _flatten(obs)
+        e = self._inputs(*flat)
+        rm, tm, om = e["robots_mask"], e["targets_mask"], e["obstacles_mask"]
+        e_s = self.f1(flat[0])
+        e_t, e_r, e_o = self.f2(e["targets"]), self.f3(e["robots"]), self.f4(e["obstacles"])
+        _, alpha, visible = self._type_graphs(e_s.unsqueeze(-2), e_s, e_t, e_r, e_o, tm, rm, om)
+        return alpha.reshape(*lead, 3), visible.reshape(*lead, 3)
+
     # --- internals ------------------------------------------------------------------------------------------
+    def _type_graphs(self, q, e_s, e_t, e_r, e_o, tm, rm, om):
+        """The three robot-level graphs and their aggregation weights: h^a, h^r, h^b (M, 3, H), alpha^{h.}
+        = softmax over the visible types of F1(e_s || h.) (M, 3), and the visible types (M, 3)."""
+        h_types = torch.cat([self.gat_a(q, e_t, tm), self.gat_r(q, e_r, rm), self.gat_b(q, e_o, om)], -2)
+        visible = torch.stack([_any(tm), _any(rm), _any(om)], dim=-1)  # (M, 3)
+        return h_types, masked_softmax(self.F1(e_s, h_types), visible), visible
+
     def _inputs(self, ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask) -> dict:
         D = self.config.entity_dim
         rm, tm, om = robots_mask > 0.5, targets_mask > 0.5, obstacles_mask > 0.5
