@@ -185,18 +185,25 @@ class CommActor(nn.Module):
         per row, the index of its observation among them; None when every row is distinct.
 
         Rows are hashed by a fixed random projection in float64 and grouped by hash; the grouping is then
-        checked exactly (every row equal to its group's first), else None, so a hash collision costs only
-        the saving, never a wrong output."""
+        checked exactly (every row equal to its group's first). A row that is not (its hash collided, e.g.
+        with a row that differs only by a velocity of 1e-34 that the float64 sum rounds away) becomes a
+        group of its own, so a collision costs a little of the saving, never a wrong output. (Giving up on
+        the whole batch instead cost one PPO minibatch in eight its saving: ten times the work.)"""
         mt = parts[0].shape[0]
         key = torch.cat([p.reshape(mt, -1) for p in parts], dim=-1).detach()
         proj = self._hash_projection(key.shape[1], key.device)
         uniq, inverse = torch.unique(key.double() @ proj, return_inverse=True)
         if uniq.shape[0] == mt:
             return None
+        rows = torch.arange(mt, device=key.device)
         first = torch.full((uniq.shape[0],), mt, dtype=torch.int64, device=key.device)
-        first.scatter_reduce_(0, inverse, torch.arange(mt, device=key.device), reduce="amin")
-        if not torch.equal(key[first][inverse], key):
-            return None
+        first.scatter_reduce_(0, inverse, rows, reduce="amin")
+        apart = (key[first][inverse] != key).any(dim=-1)
+        if bool(apart.any()):
+            odd = rows[apart]
+            inverse = inverse.clone()
+            inverse[odd] = torch.arange(first.shape[0], first.shape[0] + odd.shape[0], device=key.device)
+            first = torch.cat([first, odd])
         return first, inverse
 
     def _hash_projection(self, width: int, device: torch.device) -> torch.Tensor:

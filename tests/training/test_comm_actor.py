@@ -336,3 +336,38 @@ def test_encoding_each_distinct_member_once_changes_no_output_or_gradient(arch):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)  # float sums in another order
     assert n0 == 24 * 6  # every member of every row
     assert n1 <= 4 * 6 + 1  # each robot of each episode once (plus one all-zero padded member, if any)
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_a_member_that_differs_below_the_hash_is_a_group_of_its_own_and_the_rest_stay_shared(arch):
+    """Two member observations that differ only by a velocity of 1e-34 hash alike (the float64 sum rounds it
+    away); the near-twin is encoded apart, the batch's other members still once each, and the logits are
+    those of encoding every row."""
+    env = VecEnv(4, 6, 2, 2, seed=3, comm_view=VIEWS[arch])
+    obs = env.reset()
+    for _ in range(3):
+        obs, _, _, _ = env.step(np.random.default_rng(0).integers(0, spec.N_ACTIONS, (4, 6)))
+    flat = {k: torch.from_numpy(v.reshape(24, *v.shape[2:]).copy()) for k, v in obs.items()}
+    ego = flat["ego"]
+    copies = (ego == ego[5, 2]).all(-1)  # every row's copy of row 5's member 2 (its ego is unique to it)
+    assert copies.sum() > 1
+    ego[..., 2][copies] = 0.0  # the member stands still in x ...
+    ego[5, 2, 2] = 1e-34  # ... but in row 5 moves by 1e-34 m/s, below what the hash can see
+    results = []
+    for dedupe in (True, False):
+        actor = make_actor(arch)
+        actor.dedupe_members = dedupe
+        encoded: list[int] = []
+        hook = actor.f_ego.register_forward_hook(lambda m, i, o, seen=encoded: seen.append(i[0].shape[0]))
+        with torch.no_grad():
+            results.append((actor(flat), encoded[0]))
+        hook.remove()
+    (l1, n1), (l0, n0) = results
+    torch.testing.assert_close(l1, l0, rtol=1e-5, atol=1e-6)
+    assert n0 == 24 * 6
+    assert n1 <= 4 * 6 + 2  # the batch's members once each, the near-twin once more (and a padded member)
+    m = flat["ego"].shape[0] * flat["ego"].shape[1]
+    parts = tuple(flat[k].reshape(m, -1) for k in ("ego", "targets", "targets_mask", "obstacles", "obstacles_mask"))
+    first, inverse = make_actor(arch)._distinct_members(parts)
+    key = torch.cat(parts, dim=-1)
+    assert torch.equal(key[first][inverse], key)  # every row is exactly its group's first
