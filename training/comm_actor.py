@@ -62,6 +62,33 @@ def comm_adjacency(ego: torch.Tensor, robots_mask: torch.Tensor, local: bool) ->
     return adj
 
 
+def _last_used(used: torch.Tensor) -> int:
+    """(E,) bool -> 1 + the index of the last True (0 when none)."""
+    idx = used.nonzero()
+    return int(idx[-1, 0]) + 1 if idx.shape[0] else 0
+
+
+def _cut_padding(ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask):
+    """Team rows (M, T, ...) without the trailing member columns in which no row has a member that sees a
+    robot, and without the trailing target / obstacle slots that no member of any row sees. Exact: such a
+    member has no edge in `comm_adjacency` (it neither sends nor receives), and a masked slot never reaches
+    `SetLSTM`'s output; member 0, the row's own robot, always stays. A batch of one team size padded to the
+    largest team of the curriculum (N6 rows padded to ten members, six obstacle slots for two) drops that
+    padding from the encoder's LSTMs and from the rounds' member pairs."""
+    t = max(1, _last_used((robots_mask.amax(dim=-1) > 0.5).any(dim=0)))
+    k = _last_used((targets_mask > 0.5).flatten(0, 1).any(dim=0))
+    lo = _last_used((obstacles_mask > 0.5).flatten(0, 1).any(dim=0))
+    return (
+        ego[:, :t],
+        robots[:, :t],
+        robots_mask[:, :t],
+        targets[:, :t, :k],
+        targets_mask[:, :t, :k],
+        obstacles[:, :t, :lo],
+        obstacles_mask[:, :t, :lo],
+    )
+
+
 class SetLSTM(nn.Module):
     """LSTM over the visible entities of a padded set, in order of distance; its hidden state after the last.
 
@@ -118,7 +145,7 @@ class CommActor(nn.Module):
         self.gru_x = nn.Linear(H, 3 * H)
         self.gru_h = nn.Linear(H, 3 * H)
         self.policy_head = _mlp([H, H, spec.N_ACTIONS], last_activation=False)
-        self.dedupe_members = True  # compute what a batch repeats once (`outputs_flat`)
+        self.dedupe_members = True  # compute what a batch repeats once, without its padding (`outputs_flat`)
         self._projections: dict[int, torch.Tensor] = {}  # row hashes of `_distinct_members`, per width
         with torch.no_grad():
             self.policy_head[-1].weight.mul_(_POLICY_OUT_GAIN)
@@ -253,7 +280,12 @@ class CommActor(nn.Module):
           same team (every row of a team when it has at most T robots) share it. The last round updates
           member 0 of each row alone.
         The encoder and the first round are the actor's cost; both drop by about T for whole teams.
+        Padding is cut first (`_cut_padding`): member columns and entity slots that no row uses.
         """
+        if self.dedupe_members:
+            ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask = _cut_padding(
+                ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask
+            )
         m, t = ego.shape[:2]
         mt = m * t
         parts = (

@@ -371,3 +371,31 @@ def test_a_member_that_differs_below_the_hash_is_a_group_of_its_own_and_the_rest
     first, inverse = make_actor(arch)._distinct_members(parts)
     key = torch.cat(parts, dim=-1)
     assert torch.equal(key[first][inverse], key)  # every row is exactly its group's first
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_padding_is_cut_without_changing_an_output_or_gradient(arch):
+    """N6K2L2 rows padded to the curriculum's largest team (ten members, three target and six obstacle
+    slots): the actor drops the unused member columns and slots, with the logits and gradients of the
+    padded computation, and its LSTMs run over the slots in use only."""
+    env = VecEnv(4, 6, 2, 2, seed=5, pads=(9, 3, 6), comm_view=VIEWS[arch])
+    obs = env.reset()
+    for _ in range(3):
+        obs, _, _, _ = env.step(np.random.default_rng(1).integers(0, spec.N_ACTIONS, (4, 6)))
+    flat = {k: torch.from_numpy(v.reshape(24, *v.shape[2:])) for k, v in obs.items()}
+    assert flat["ego"].shape[1] == 10 and flat["obstacles"].shape[2] == 6
+    results = []
+    for dedupe in (True, False):
+        actor = make_actor(arch).train()
+        actor.dedupe_members = dedupe
+        steps: list[int] = []
+        hook = actor.lstm_o.lstm.register_forward_hook(lambda m, i, o, seen=steps: seen.append(i[0].shape[1]))
+        logits = actor(flat)
+        hook.remove()
+        (logits * torch.linspace(-1, 1, logits.numel()).reshape(logits.shape)).sum().backward()
+        results.append((logits.detach(), [p.grad.clone() for p in actor.parameters()], steps[0]))
+    (l1, g1, s1), (l0, g0, s0) = results
+    torch.testing.assert_close(l1, l0, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g1, g0, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert s0 == 6 and s1 <= 2  # the obstacle LSTM's steps: every slot, then the two obstacles' slots
