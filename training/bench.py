@@ -12,15 +12,27 @@ from training.config import StageConfig, TrainConfig
 from training.mappo import Trainer
 
 
-def bench_train(hidden: int = 128, updates: int = 3, threads: int = 2, n_envs: int = 128) -> dict:
-    """Time `updates` PPO updates (after one warm-up update) of the default N=6, K=2, L=2 setup."""
+def bench_train(
+    hidden: int | None = None, updates: int = 3, threads: int = 2, n_envs: int | None = None, config=None
+) -> dict:
+    """Time `updates` PPO updates (after one warm-up update) of the default N=6, K=2, L=2 setup, or of a
+    training config (`config`, a TrainConfig: its arch, team, observation pads and rollout size, from fresh
+    weights, at its last stage's target speed). hidden / n_envs: 128 / 128 by default, or the config's."""
+    base = config if config is not None else TrainConfig(hidden=128, n_envs=128)
     cfg = dataclasses.replace(
-        TrainConfig(),
-        hidden=hidden,
+        base,
+        hidden=hidden or base.hidden,
         torch_threads=threads,
-        n_envs=n_envs,
+        n_envs=n_envs or base.n_envs,
         eval_episodes=0,
-        stages=(StageConfig(target_speed=0.4, updates=updates + 1, dagger_iters=0),),
+        init_actor="",
+        stages=(
+            StageConfig(
+                target_speed=base.stages[-1].target_speed if config is not None else 0.4,
+                updates=updates + 1,
+                dagger_iters=0,
+            ),
+        ),
         checkpoint_every_s=1e9,
     )
     with tempfile.TemporaryDirectory() as tmp:
@@ -42,7 +54,10 @@ def bench_train(hidden: int = 128, updates: int = 3, threads: int = 2, n_envs: i
     parts["other"] = max(0.0, wall - sum(parts.values()))
     return {
         "agent_samples_per_s": samples / wall,
-        "hidden": hidden,
+        "arch": cfg.arch,
+        "hidden": cfg.hidden,
+        "n_envs": cfg.n_envs,
+        "update_s": wall / updates,
         "threads": threads,
         "torch": torch.__version__,
         "samples": samples,

@@ -135,10 +135,18 @@ def register_bench(bench_sub: argparse._SubParsersAction, formatter_class: type)
         "train",
         help="end-to-end MAPPO throughput (env, rollout inference, PPO update) and where time goes",
         formatter_class=formatter_class,
-        description="Run a few PPO updates of the default N=6, K=2, L=2 setup; print samples/s and shares.",
-        epilog="example:\n  meca bench train --hidden 128 --threads 2 --json",
+        description=(
+            "Run a few PPO updates of the default N=6, K=2, L=2 setup, or of a training config (--config: its\n"
+            "arch, team, observation pads and rollout size, from fresh weights, at its last stage's speed);\n"
+            "print samples/s, seconds per update and where the time goes."
+        ),
+        epilog=(
+            "examples:\n  meca bench train --hidden 128 --threads 2 --json\n"
+            "  meca bench train --config training/study/commc.yaml --updates 1 --threads 1"
+        ),
     )
-    t.add_argument("--hidden", type=int, default=128, help="network width (default 128)")
+    t.add_argument("--config", default=None, metavar="FILE", help="a training config YAML (default: none)")
+    t.add_argument("--hidden", type=int, default=None, help="network width (default 128, or the config's)")
     t.add_argument("--updates", type=int, default=3, help="timed PPO updates after one warm-up (default 3)")
     t.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     t.add_argument("--json", action="store_true", help="print one JSON object")

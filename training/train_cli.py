@@ -130,12 +130,18 @@ def _tensorboard_dir(args, run_dir: Path) -> Path | None:
 def run_bench_train(args) -> int:
     from training.bench import bench_train
 
-    out = bench_train(hidden=args.hidden, updates=args.updates, threads=args.threads)
+    config = None
+    if args.config is not None:
+        from training.config import load_train_config
+
+        config = load_train_config(args.config)
+    out = bench_train(hidden=args.hidden, updates=args.updates, threads=args.threads, config=config)
     if args.json:
         print(json.dumps(out))
     else:
         print(
-            f"{out['agent_samples_per_s']:,.0f} agent-samples/s (hidden {args.hidden}, {args.threads} threads)"
+            f"{out['agent_samples_per_s']:,.0f} agent-samples/s, {out['update_s']:.1f} s per update "
+            f"(arch {out['arch']}, hidden {out['hidden']}, {out['n_envs']} envs, {args.threads} threads)"
         )
         for k, v in out["time_fraction"].items():
             print(f"  {k:16s} {100 * v:5.1f}%")
