@@ -68,6 +68,27 @@ def _last_used(used: torch.Tensor) -> int:
     return int(idx[-1, 0]) + 1 if idx.shape[0] else 0
 
 
+def _last_used_per_row(used: torch.Tensor) -> torch.Tensor:
+    """(M, E) bool -> (M,) int64: 1 + the index of each row's last True (0 when none)."""
+    e = used.shape[-1]
+    pos = torch.arange(1, e + 1, device=used.device)
+    return torch.where(used, pos, torch.zeros_like(pos)).amax(dim=-1) if e else used.new_zeros(used.shape[0])
+
+
+def _padding_groups(robots_mask, targets_mask, obstacles_mask) -> list[torch.Tensor] | None:
+    """Rows (M, T, ...) grouped by what `_cut_padding` would keep of each alone (members, target slots,
+    obstacle slots): the row indices of each group, or None when every row keeps the same."""
+    members = _last_used_per_row(robots_mask.amax(dim=-1) > 0.5).clamp(min=1)
+    k = _last_used_per_row((targets_mask > 0.5).any(dim=1))
+    lo = _last_used_per_row((obstacles_mask > 0.5).any(dim=1))
+    width = (robots_mask.shape[1] + 1, targets_mask.shape[-1] + 1, obstacles_mask.shape[-1] + 1)
+    signature = (members * width[1] + k) * width[2] + lo
+    kinds, group = torch.unique(signature, return_inverse=True)
+    if kinds.shape[0] == 1:
+        return None
+    return [(group == g).nonzero().squeeze(-1) for g in range(kinds.shape[0])]
+
+
 def _cut_padding(ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask):
     """Team rows (M, T, ...) without the trailing member columns in which no row has a member that sees a
     robot, and without the trailing target / obstacle slots that no member of any row sees. Exact: such a
@@ -280,12 +301,25 @@ class CommActor(nn.Module):
           same team (every row of a team when it has at most T robots) share it. The last round updates
           member 0 of each row alone.
         The encoder and the first round are the actor's cost; both drop by about T for whole teams.
-        Padding is cut first (`_cut_padding`): member columns and entity slots that no row uses.
+        Padding is cut first (`_cut_padding`): member columns and entity slots that no row uses. A batch of
+        several team sizes (a DAgger minibatch of the curriculum's teams) runs as one batch per padding
+        signature (`_padding_groups`), each cut to its own size; the rows' outputs are the same.
         """
-        if self.dedupe_members:
-            ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask = _cut_padding(
-                ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask
-            )
+        inputs = (ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask)
+        if not self.dedupe_members:
+            return self._outputs_rows(*inputs)
+        groups = _padding_groups(robots_mask, targets_mask, obstacles_mask)
+        if groups is None:
+            return self._outputs_rows(*_cut_padding(*inputs))
+        outs = [self._outputs_rows(*_cut_padding(*(x[rows] for x in inputs))) for rows in groups]
+        back = torch.argsort(torch.cat(groups))  # row r of the batch is row back[r] of the groups' outputs
+        logits = torch.cat([o.logits for o in outs])[back]
+        return ActorOutputs(logits, torch.cat([o.embedding for o in outs])[back], None)
+
+    def _outputs_rows(
+        self, ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask
+    ) -> ActorOutputs:
+        """`outputs_flat` of one batch of rows as they are (no grouping, no cut)."""
         m, t = ego.shape[:2]
         mt = m * t
         parts = (

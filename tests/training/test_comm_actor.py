@@ -399,3 +399,37 @@ def test_padding_is_cut_without_changing_an_output_or_gradient(arch):
     for a, b in zip(g1, g0, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     assert s0 == 6 and s1 <= 2  # the obstacle LSTM's steps: every slot, then the two obstacles' slots
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_a_batch_of_several_team_sizes_runs_each_cut_to_its_own_padding(arch):
+    """A DAgger-like minibatch: rows of N6K2L2, N8K2L4 and N10K2L3 episodes, padded alike and shuffled. The
+    actor runs one batch per padding, each cut to its own, with the logits and gradients of the padded
+    computation in the batch's row order."""
+    pads = (9, 3, 6)
+    rows = {k: [] for k in spec.OBS_KEYS}
+    for seed, (n, k, lo) in enumerate(((6, 2, 2), (8, 2, 4), (10, 2, 3))):
+        env = VecEnv(2, n, k, lo, seed=seed, pads=pads, comm_view=VIEWS[arch])
+        obs = env.reset()
+        for _ in range(2):
+            obs, _, _, _ = env.step(np.random.default_rng(seed).integers(0, spec.N_ACTIONS, (2, n)))
+        for key, v in obs.items():
+            rows[key].append(torch.from_numpy(v.reshape(2 * n, *v.shape[2:])))
+    perm = torch.randperm(48, generator=torch.Generator().manual_seed(2))
+    flat = {k: torch.cat(v)[perm] for k, v in rows.items()}
+    results = []
+    for dedupe in (True, False):
+        actor = make_actor(arch).train()
+        actor.dedupe_members = dedupe
+        steps: list[int] = []
+        hook = actor.lstm_o.lstm.register_forward_hook(lambda m, i, o, seen=steps: seen.append(i[0].shape[1]))
+        logits = actor(flat)
+        hook.remove()
+        (logits * torch.linspace(-1, 1, logits.numel()).reshape(logits.shape)).sum().backward()
+        results.append((logits.detach(), [p.grad.clone() for p in actor.parameters()], steps))
+    (l1, g1, s1), (l0, g0, s0) = results
+    torch.testing.assert_close(l1, l0, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g1, g0, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert s0 == [6]
+    assert len(s1) >= 2 and min(s1) <= 2 and max(s1) <= 4  # one LSTM run per padding, none over six slots
