@@ -349,11 +349,11 @@ class Actor(nn.Module):
         obstacles_mask: torch.Tensor,
     ) -> ActorOutputs:
         """`outputs` on inputs with one batch dim (M, ...), positional in `spec.OBS_KEYS` order (for ONNX)."""
-        e = self._inputs(ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask)
+        e, e_s, e_t, e_r, e_o = self._encodings(
+            ego, robots, robots_mask, targets, targets_mask, obstacles, obstacles_mask
+        )
         rm, tm, om = e["robots_mask"], e["targets_mask"], e["obstacles_mask"]
-        e_s = self.f1(ego)  # (M, H)
         q = e_s.unsqueeze(-2)  # (M, 1, H): robot i is the one query node of each robot-level graph
-        e_t, e_r, e_o = self.f2(e["targets"]), self.f3(e["robots"]), self.f4(e["obstacles"])
         if self.config.arch == "gat":
             keys = torch.cat([e_r, e_t, e_o], dim=-2)
             mask = torch.cat([rm, tm, om], dim=-1)
@@ -383,14 +383,17 @@ class Actor(nn.Module):
         if self.config.arch == "gat":
             raise ValueError("arch 'gat' has no attention aggregation (one graph over every entity)")
         lead, flat = _flatten(obs)
-        e = self._inputs(*flat)
+        e, e_s, e_t, e_r, e_o = self._encodings(*flat)
         rm, tm, om = e["robots_mask"], e["targets_mask"], e["obstacles_mask"]
-        e_s = self.f1(flat[0])
-        e_t, e_r, e_o = self.f2(e["targets"]), self.f3(e["robots"]), self.f4(e["obstacles"])
         _, alpha, visible = self._type_graphs(e_s.unsqueeze(-2), e_s, e_t, e_r, e_o, tm, rm, om)
         return alpha.reshape(*lead, 3), visible.reshape(*lead, 3)
 
     # --- internals ------------------------------------------------------------------------------------------
+    def _encodings(self, ego, *entities):
+        """The masked inputs (`_inputs`) and the encodings e_s (M, H), e^k, e^j, e^l (M, E, H) of III-B."""
+        e = self._inputs(ego, *entities)
+        return e, self.f1(ego), self.f2(e["targets"]), self.f3(e["robots"]), self.f4(e["obstacles"])
+
     def _type_graphs(self, q, e_s, e_t, e_r, e_o, tm, rm, om):
         """The three robot-level graphs and their aggregation weights: h^a, h^r, h^b (M, 3, H), alpha^{h.}
         = softmax over the visible types of F1(e_s || h.) (M, 3), and the visible types (M, 3)."""
