@@ -12,14 +12,13 @@ from training.config import StageConfig, TrainConfig
 from training.mappo import Trainer
 
 
-def bench_train(
+def bench_config(
     hidden: int | None = None, updates: int = 3, threads: int = 2, n_envs: int | None = None, config=None
-) -> dict:
-    """Time `updates` PPO updates (after one warm-up update) of the default N=6, K=2, L=2 setup, or of a
-    training config (`config`, a TrainConfig: its arch, team, observation pads and rollout size, from fresh
-    weights, at its last stage's target speed). hidden / n_envs: 128 / 128 by default, or the config's."""
+) -> TrainConfig:
+    """The config `bench_train` runs: one PPO stage of `updates` + 1 updates (the first is the warm-up), each
+    training the actor and the critic, from fresh weights, without evaluation or checkpoints."""
     base = config if config is not None else TrainConfig(hidden=128, n_envs=128)
-    cfg = dataclasses.replace(
+    return dataclasses.replace(
         base,
         hidden=hidden or base.hidden,
         torch_threads=threads,
@@ -31,10 +30,20 @@ def bench_train(
                 target_speed=base.stages[-1].target_speed if config is not None else 0.4,
                 updates=updates + 1,
                 dagger_iters=0,
+                critic_warmup=0,  # every timed update trains the actor too (the stage default warms the critic)
             ),
         ),
         checkpoint_every_s=1e9,
     )
+
+
+def bench_train(
+    hidden: int | None = None, updates: int = 3, threads: int = 2, n_envs: int | None = None, config=None
+) -> dict:
+    """Time `updates` PPO updates (after one warm-up update) of the default N=6, K=2, L=2 setup, or of a
+    training config (`config`, a TrainConfig: its arch, team, observation pads and rollout size, at its last
+    stage's target speed). hidden / n_envs: 128 / 128 by default, or the config's."""
+    cfg = bench_config(hidden, updates, threads, n_envs, config)
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(cfg, tmp)
         tr.run(max_updates=1)  # warm-up: allocations, first env reset

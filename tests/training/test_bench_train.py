@@ -24,3 +24,11 @@ def test_bench_train_times_the_ppo_updates_of_a_config(tmp_path, capsys):
 
     assert main(["bench", "train", "--config", str(config), "--updates", "1", "--threads", "1"]) == 0
     assert "s per update (arch commc, hidden 32, 8 envs, 1 threads)" in capsys.readouterr().out
+
+
+def test_every_timed_update_trains_the_actor():
+    from training.bench import bench_config
+
+    for config in (None, _tiny(arch="commc")):
+        (stage,) = bench_config(updates=3, config=config).stages
+        assert (stage.updates, stage.dagger_iters, stage.critic_warmup) == (4, 0, 0)
