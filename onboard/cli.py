@@ -54,29 +54,34 @@ def build_parser() -> argparse.ArgumentParser:
         if hasattr(module, "register"):
             module.register(sub, _Formatter)
     # `meca study <study>` and `meca bench <what>` gather the studies and benchmarks of several packages.
-    studies = [m for m in modules if hasattr(m, "register_study")]
-    if studies:
-        study = sub.add_parser(
-            "study",
-            help="studies that regenerate the documented comparisons (targets' calibration, Tables I/II, Fig. 3)",
-            description="Studies behind docs/results.md; each writes JSON (and a plot) and resumes when rerun.",
-            formatter_class=_Formatter,
-        )
-        study_sub = study.add_subparsers(dest="study", metavar="<study>", required=True)
-        for module in studies:
-            module.register_study(study_sub, _Formatter)
-    benches = [m for m in modules if hasattr(m, "register_bench")]
-    if benches:
-        bench = sub.add_parser(
-            "bench",
-            help="measure throughput and latency on this machine",
-            description="Benchmarks: each prints a table, or one JSON object with --json.",
-            formatter_class=_Formatter,
-        )
-        bench_sub = bench.add_subparsers(dest="bench", metavar="<what>", required=True)
-        for module in benches:
-            module.register_bench(bench_sub, _Formatter)
+    _gather(
+        sub,
+        modules,
+        "study",
+        summary="studies that regenerate the documented comparisons (targets' calibration, Tables I/II, Fig. 3)",
+        description="Studies behind docs/results.md; each writes JSON (and a plot) and resumes when rerun.",
+        metavar="<study>",
+    )
+    _gather(
+        sub,
+        modules,
+        "bench",
+        summary="measure throughput and latency on this machine",
+        description="Benchmarks: each prints a table, or one JSON object with --json.",
+        metavar="<what>",
+    )
     return parser
+
+
+def _gather(sub, modules: list, name: str, *, summary: str, description: str, metavar: str) -> None:
+    """`meca NAME <...>`: the subcommands that modules add through their `register_NAME(subparsers, fmt)`."""
+    contributors = [m for m in modules if hasattr(m, f"register_{name}")]
+    if not contributors:
+        return
+    parser = sub.add_parser(name, help=summary, description=description, formatter_class=_Formatter)
+    subs = parser.add_subparsers(dest=name, metavar=metavar, required=True)
+    for module in contributors:
+        getattr(module, f"register_{name}")(subs, _Formatter)
 
 
 def command_prog(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:

@@ -384,20 +384,8 @@ def test_padding_is_cut_without_changing_an_output_or_gradient(arch):
         obs, _, _, _ = env.step(np.random.default_rng(1).integers(0, spec.N_ACTIONS, (4, 6)))
     flat = {k: torch.from_numpy(v.reshape(24, *v.shape[2:])) for k, v in obs.items()}
     assert flat["ego"].shape[1] == 10 and flat["obstacles"].shape[2] == 6
-    results = []
-    for dedupe in (True, False):
-        actor = make_actor(arch).train()
-        actor.dedupe_members = dedupe
-        steps: list[int] = []
-        hook = actor.lstm_o.lstm.register_forward_hook(lambda m, i, o, seen=steps: seen.append(i[0].shape[1]))
-        logits = actor(flat)
-        hook.remove()
-        (logits * torch.linspace(-1, 1, logits.numel()).reshape(logits.shape)).sum().backward()
-        results.append((logits.detach(), [p.grad.clone() for p in actor.parameters()], steps[0]))
-    (l1, g1, s1), (l0, g0, s0) = results
-    torch.testing.assert_close(l1, l0, rtol=1e-5, atol=1e-6)
-    for a, b in zip(g1, g0, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    s1, s0 = _same_outputs_cut_and_padded(arch, flat)
+    s1, s0 = s1[0], s0[0]
     assert s0 == 6 and s1 <= 2  # the obstacle LSTM's steps: every slot, then the two obstacles' slots
 
 
@@ -417,6 +405,14 @@ def test_a_batch_of_several_team_sizes_runs_each_cut_to_its_own_padding(arch):
             rows[key].append(torch.from_numpy(v.reshape(2 * n, *v.shape[2:])))
     perm = torch.randperm(48, generator=torch.Generator().manual_seed(2))
     flat = {k: torch.cat(v)[perm] for k, v in rows.items()}
+    s1, s0 = _same_outputs_cut_and_padded(arch, flat)
+    assert s0 == [6]
+    assert len(s1) >= 2 and min(s1) <= 2 and max(s1) <= 4  # one LSTM run per padding, none over six slots
+
+
+def _same_outputs_cut_and_padded(arch: str, flat: dict) -> tuple[list[int], list[int]]:
+    """Logits and gradients of the actor with its savings (`dedupe_members`) equal those without; returns the
+    obstacle LSTM's step counts of its runs, with and without."""
     results = []
     for dedupe in (True, False):
         actor = make_actor(arch).train()
@@ -430,6 +426,5 @@ def test_a_batch_of_several_team_sizes_runs_each_cut_to_its_own_padding(arch):
     (l1, g1, s1), (l0, g0, s0) = results
     torch.testing.assert_close(l1, l0, rtol=1e-5, atol=1e-6)
     for a, b in zip(g1, g0, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
-    assert s0 == [6]
-    assert len(s1) >= 2 and min(s1) <= 2 and max(s1) <= 4  # one LSTM run per padding, none over six slots
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)  # float sums in another order
+    return s1, s0
