@@ -318,8 +318,10 @@ def _bench_actor(args: argparse.Namespace) -> int:
 
 
 def _attention(args) -> int:
+    import torch  # noqa: F401  (without the training extra, main() names it before anything else is checked)
+
     from onboard.errors import MecaError
-    from training.attention_probe import format_line, probe  # torch: main() names the extra if it is missing
+    from training.attention_probe import format_line, probe
 
     if args.episodes < 1 or args.steps < 1:
         raise MecaError("--episodes and --steps must be >= 1")

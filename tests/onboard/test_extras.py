@@ -72,6 +72,7 @@ NEEDS_EXTRA = [
     (("export",), ("{tmp}/checkpoint.pt", "-o", "{tmp}/m.onnx"), "train"),
     (("bench", "plant"), ("--robots", "10", "--seconds", "0.1"), "sim"),
     (("bench", "train"), (), "train"),
+    (("study", "attention"), ("{tmp}/run",), "train"),
     (("bench", "actor"), (), "train"),
     (("bench", "recorder"), (), "ground"),
     (("bench", "review"), (), "ground"),
