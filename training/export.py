@@ -13,6 +13,7 @@ import copy
 import datetime
 import hashlib
 import importlib.metadata
+import itertools
 import json
 import os
 import tempfile
@@ -258,6 +259,17 @@ def _verify_same_function(fused: nn.Module, reference: nn.Module, pads: Mapping[
                 raise RuntimeError(f"fused {name} differs from the reference graph by {err:.2e}")
 
 
+def _manifest_header(manifest: Path) -> str:
+    """The comment lines that open an existing manifest (what it is for, kept as its author wrote them), or
+    the fleet manifest's header for a new file."""
+    if manifest.exists():
+        lines = manifest.read_text().splitlines(keepends=True)
+        lead = "".join(itertools.takewhile(lambda ln: ln.startswith("#"), lines))
+        if lead:
+            return lead
+    return _MANIFEST_HEADER
+
+
 def update_manifest(
     manifest: str | os.PathLike,
     name: str,
@@ -289,7 +301,7 @@ def update_manifest(
         except WireError as exc:
             raise ConfigError(f"{manifest}: entry {name!r} cannot be signed: {exc}") from None
     models = [m for m in models if m.get("name") != name] + [entry]
-    text = _MANIFEST_HEADER + yaml.safe_dump({"models": models}, sort_keys=False, width=120)
+    text = _manifest_header(manifest) + yaml.safe_dump({"models": models}, sort_keys=False, width=120)
     manifest.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{manifest.name}.", suffix=".tmp", dir=manifest.parent)
     with os.fdopen(fd, "w") as f:

@@ -177,6 +177,22 @@ def test_manifest_lists_the_file_with_its_sha256_and_replaces_by_name(exported, 
     assert PolicyModel(path, manifest=manifest).manifest_entry["name"] == "second"
 
 
+
+def test_a_manifest_keeps_the_comment_that_opens_it(exported, tmp_path):
+    _, path = exported
+    meta = {p.key: p.value for p in onnx.load(path).metadata_props}
+    new = tmp_path / "new" / "manifest.yaml"
+    update_manifest(new, "first", path, meta)
+    assert new.read_text().startswith("# Policy models a fleet may run")
+    research = tmp_path / "research.yaml"
+    research.write_text("# Research models, not for a fleet.\n# Pass it explicitly.\nmodels: []\n")
+    update_manifest(research, "trial", path, meta)
+    update_manifest(research, "trial2", path, meta)
+    text = research.read_text()
+    assert text.startswith("# Research models, not for a fleet.\n# Pass it explicitly.\nmodels:\n"), text
+    assert [e["name"] for e in load_manifest(research)] == ["trial", "trial2"]
+
+
 SIGN_KEY = bytes(range(1, 33))
 
 

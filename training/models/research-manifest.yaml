@@ -129,3 +129,30 @@ models:
       false}'
     train_config_sha256: d699157674974bf47d03ed79ba65863ae528fef7de156d483180948a1dfee1b4
     software_version: meca-hil 0.1.0
+- name: study_hrg
+  file: study_hrg/model.onnx
+  sha256: 1d562f346980629a1d57dbd0a837da45852271390ca16ee574df1309507ddfcb
+  created: '2026-12-17T20:39:31+00:00'
+  arch: hrg
+  metadata:
+    obs_layout_version: '1'
+    obs_keys: ego,robots,robots_mask,targets,targets_mask,obstacles,obstacles_mask
+    dt_s: '0.1'
+    robot_max_speed_mps: '1.0'
+    accel_mps2: '5.0'
+    damping: '0.25'
+    visual_radius_m: '1.6'
+    n_actions: '5'
+    pad_robots: '9'
+    pad_targets: '3'
+    pad_obstacles: '6'
+    arch: hrg
+    hidden: '128'
+    use_entity_velocity: 'false'
+    movement_model: none
+    actor_config: '{"arch": "hrg", "hidden": 128, "leaky_relu_slope": 0.2, "movement_target_frame": false, "use_entity_velocity":
+      false}'
+    train_config_sha256: 0b6a544255c6e5f6e8e66f2074f02a8925f4303bffb31e7774ab6ce55455ce29
+    target_escape: vertex-f2.5-axis-s0.5
+    software_version: meca-hil 0.1.0
+    graph: reference
