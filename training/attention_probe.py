@@ -34,7 +34,6 @@ def probe(run: str | Path, episodes: int = 32, steps: int = 60, seed: int = 7, s
     saturated share); arch gat has none (`mean` and `saturated` are None)."""
     import torch
 
-    from sim.vecenv import VecEnv
     from training.checkpoint import load_checkpoint
     from training.config import config_from_dict
     from training.mappo import Trainer
@@ -51,18 +50,7 @@ def probe(run: str | Path, episodes: int = 32, steps: int = 60, seed: int = 7, s
         tr = Trainer(cfg, Path(tmp))
     tr.actor.load_state_dict(load_checkpoint(run_actor_file(run))["actor"])
     tr.actor.eval()
-    env = VecEnv(
-        n_envs=episodes,
-        n_robots=cfg.n_robots,
-        n_targets=cfg.n_targets,
-        n_obstacles=cfg.n_obstacles,
-        target_speed=v,
-        seed=seed,
-        pads=tr.pads,
-        targets=cfg.targets,
-        paper_pairs=cfg.paper_pairs,
-        success_criterion=cfg.success_criterion,
-    )
+    env = tr.eval_env(v, episodes, seed)
     obs = env.reset()
     weights = []
     with torch.no_grad():

@@ -64,8 +64,7 @@ def comm_adjacency(ego: torch.Tensor, robots_mask: torch.Tensor, local: bool) ->
 
 def _last_used(used: torch.Tensor) -> int:
     """(E,) bool -> 1 + the index of the last True (0 when none)."""
-    idx = used.nonzero()
-    return int(idx[-1, 0]) + 1 if idx.shape[0] else 0
+    return int(_last_used_per_row(used.unsqueeze(0))[0])
 
 
 def _last_used_per_row(used: torch.Tensor) -> torch.Tensor:

@@ -198,14 +198,11 @@ class Trainer(PPOMixin, DaggerMixin):
         self.last_eval_collision = float(np.mean(colls))
         return float(np.mean([r[0] for r in rates])), float(np.mean([r[1] for r in rates]))
 
-    @torch.no_grad()
-    def greedy_success(
-        self, target_speed, episodes: int, seed: int = 12345, robot_lag_s=0.0, team=None
-    ) -> tuple[float, float]:
-        """Greedy success rates (paper, strict) over `episodes` episodes; target_speed and robot_lag_s: a float
-        or one per slot; team: (N, K, L), default the config's."""
+    def eval_env(self, target_speed, episodes: int, seed: int, robot_lag_s=0.0, team=None) -> VecEnv:
+        """An env of `episodes` slots on the run's task (its targets, success test, observation pads and view);
+        team: (N, K, L), default the config's."""
         n_r, n_t, n_o = team or (self.cfg.n_robots, self.cfg.n_targets, self.cfg.n_obstacles)
-        env = VecEnv(
+        return VecEnv(
             robot_lag_s=robot_lag_s,
             n_envs=episodes,
             n_robots=n_r,
@@ -219,6 +216,14 @@ class Trainer(PPOMixin, DaggerMixin):
             success_criterion=self.cfg.success_criterion,
             comm_view=self.comm_view,
         )
+
+    @torch.no_grad()
+    def greedy_success(
+        self, target_speed, episodes: int, seed: int = 12345, robot_lag_s=0.0, team=None
+    ) -> tuple[float, float]:
+        """Greedy success rates (paper, strict) over `episodes` episodes; target_speed and robot_lag_s: a float
+        or one per slot; team: (N, K, L), default the config's."""
+        env = self.eval_env(target_speed, episodes, seed, robot_lag_s, team)
         obs = env.reset()
         done_eps, succ, succ_s, coll = 0, 0, 0, 0
         finished = np.zeros(env.n_envs, bool)
