@@ -73,3 +73,63 @@ def bench_train(
         "wall_s": wall,
         "time_fraction": {k: v / wall for k, v in parts.items()},
     }
+
+
+def bench_dagger(config: TrainConfig, iterations: int = 2, threads: int = 1) -> dict:
+    """Time `iterations` DAgger iterations (after one warm-up) of a training config's first imitation stage:
+    its arch, teams, observation pads and env slots, at that stage's target speed, from fresh weights. Each
+    iteration collects its env-steps (the beta-mixed policy, the expert's labels) and fits the actor on the
+    aggregated set; the fit grows with that set (up to `dagger.buffer_samples`), so the figure to compare
+    between actors is the time per imitation minibatch."""
+    first = next((st for st in config.stages if st.dagger_iters > 0), None)
+    if first is None:
+        raise ValueError("the config has no DAgger stage (no stage with dagger_iters > 0)")
+    cfg = dataclasses.replace(
+        config,
+        torch_threads=threads,
+        eval_episodes=0,
+        init_actor="",
+        # one more iteration than is run, so the aggregated set is kept through the timed ones
+        stages=(dataclasses.replace(first, dagger_iters=iterations + 2, updates=0),),
+        checkpoint_every_s=1e9,
+    )
+    d = cfg.dagger
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = Trainer(cfg, tmp)
+        for i in range(iterations + 1):
+            for k in tr.timers:
+                tr.timers[k] = 0.0
+            t0, before = time.perf_counter(), tr.state.agent_samples
+            tr.run(max_updates=1)
+            wall = time.perf_counter() - t0
+            n = tr.dagger_data["label"].shape[0]
+            minibatches = d.epochs * -(-n // d.minibatch)
+            if i == 0:  # warm-up: allocations, first env reset
+                continue
+            rows.append(
+                {
+                    "wall_s": wall,
+                    "agent_samples": tr.state.agent_samples - before,
+                    "collect_s": tr.timers["dagger_collect"],
+                    "fit_s": tr.timers["dagger_fit"],
+                    "set_samples": n,
+                    "fit_minibatches": minibatches,
+                    "fit_ms_per_minibatch": 1000 * tr.timers["dagger_fit"] / minibatches,
+                }
+            )
+    collect = sum(r["collect_s"] for r in rows)
+    return {
+        "arch": cfg.arch,
+        "hidden": cfg.hidden,
+        "n_envs": cfg.n_envs,
+        "teams": list(cfg.teams),
+        "target_speed": first.target_speed,
+        "threads": threads,
+        "torch": torch.__version__,
+        "minibatch": d.minibatch,
+        "iterations": rows,
+        "fit_ms_per_minibatch": sum(r["fit_s"] for r in rows) * 1000 / sum(r["fit_minibatches"] for r in rows),
+        "collect_s_per_iteration": collect / len(rows),
+        "collect_agent_samples_per_s": sum(r["agent_samples"] for r in rows) / collect,
+    }

@@ -109,6 +109,20 @@ def _cut_padding(ego, robots, robots_mask, targets, targets_mask, obstacles, obs
     )
 
 
+def _row_groups(rows: torch.Tensor) -> torch.Tensor:
+    """(M, T) int64 -> (M,) the group of each row, equal rows in one group (`torch.unique(dim=0)`'s inverse,
+    without its row-by-row comparisons): rows hashed by a fixed random projection in float64, the grouping
+    checked exactly, and the exact grouping taken if a hash collided."""
+    gen = torch.Generator().manual_seed(rows.shape[1])
+    proj = (torch.rand(rows.shape[1], generator=gen, dtype=torch.float64) + 0.5).to(rows.device)
+    _, group = torch.unique(rows.double() @ proj, return_inverse=True)
+    first = torch.full((int(group.max()) + 1,), rows.shape[0], dtype=torch.int64, device=rows.device)
+    first.scatter_reduce_(0, group, torch.arange(rows.shape[0], device=rows.device), reduce="amin")
+    if bool((rows[first][group] != rows).any()):
+        return torch.unique(rows, dim=0, return_inverse=True)[1]
+    return group
+
+
 class SetLSTM(nn.Module):
     """LSTM over the visible entities of a padded set, in order of distance; its hidden state after the last.
 
@@ -126,12 +140,18 @@ class SetLSTM(nn.Module):
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         if x.shape[-2] == 0:
             return x.new_zeros(x.shape[0], self.hidden)
-        x = torch.where(mask.unsqueeze(-1), x, torch.zeros_like(x))
+        # Every slot visible (CommC once padding is cut): the LSTM's state after its last step is the output.
+        # Never while tracing for the ONNX export, which must keep the masked computation.
+        every = not torch.jit.is_tracing() and bool(mask.all())
+        if not every:
+            x = torch.where(mask.unsqueeze(-1), x, torch.zeros_like(x))
         dist = torch.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
         key = torch.where(mask, dist if self.nearest_last else -dist, torch.full_like(dist, _MASKED_KEY))
         order = torch.argsort(key, dim=-1, descending=True)
         xs = torch.gather(x, 1, order.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
-        out, _ = self.lstm(xs)  # (M, E, H)
+        out, (h_n, _) = self.lstm(xs)  # (M, E, H), (1, M, H)
+        if every:
+            return h_n[0]
         n = mask.to(torch.int64).sum(dim=-1)
         last = (n - 1).clamp(min=0).view(-1, 1, 1).expand(-1, 1, self.hidden)
         h = torch.gather(out, 1, last).squeeze(1)
@@ -202,8 +222,13 @@ class CommActor(nn.Module):
         neighbour_ego: torch.Tensor,
         neighbour_mask: torch.Tensor,
     ) -> torch.Tensor:
-        """One round for receivers (..., H), (..., 4) from senders (..., S, H), (..., S, 4), mask (..., S)."""
-        return self._update(hidden, ego, self.msg_h(neighbour_hidden), neighbour_ego, neighbour_mask > 0.5)
+        """One round for receivers (..., H), (..., 4) from senders (..., S, H), (..., S, 4), mask (..., S).
+        Masked sender slots may hold anything (the exported round's contract): they are zeroed first."""
+        mask = neighbour_mask > 0.5
+        keep = mask.unsqueeze(-1)
+        neighbour_hidden = torch.where(keep, neighbour_hidden, torch.zeros_like(neighbour_hidden))
+        neighbour_ego = torch.where(keep, neighbour_ego, torch.zeros_like(neighbour_ego))
+        return self._update(hidden, ego, self.msg_h(neighbour_hidden), neighbour_ego, mask)
 
     def head(self, hidden: torch.Tensor) -> torch.Tensor:
         return self.policy_head(hidden)
@@ -213,9 +238,10 @@ class CommActor(nn.Module):
         D = self.config.entity_dim
         rel = (sender_ego - ego.unsqueeze(-2))[..., :D]  # s_j - s_i
         msg = torch.relu(sent + self.msg_rel(rel))
-        msg = torch.where(mask.unsqueeze(-1), msg, torch.zeros_like(msg))
-        count = mask.to(msg.dtype).sum(dim=-1, keepdim=True)
-        agg = msg.sum(dim=-2) / count.clamp(min=1.0)
+        # the mean over the senders as one product with weights 1 / count (0 for a robot that sends nothing)
+        weight = mask.to(msg.dtype)
+        weight = weight / weight.sum(dim=-1, keepdim=True).clamp(min=1.0)
+        agg = (weight.unsqueeze(-2) @ msg).squeeze(-2)
         return self._gru(agg, hidden)
 
     def _gru(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
@@ -297,9 +323,12 @@ class CommActor(nn.Module):
           env-steps, a DAgger minibatch of team blocks) repeats each T times;
         - the rounds before the last, once per distinct team: a member's state after them depends only on
           the row's members (the same multiset of observations), not on their order, so rows holding the
-          same team (every row of a team when it has at most T robots) share it. The last round updates
-          member 0 of each row alone.
-        The encoder and the first round are the actor's cost; both drop by about T for whole teams.
+          same team (every row of a team when it has at most T robots) share it;
+        - the last round's message maps W_h h_j + b, once per distinct state; the last round then updates
+          member 0 of each row alone, reading its senders' states by index (`_team_rounds`).
+        The encoder and the first round are the actor's cost; both drop by about T for whole teams. Up to
+        float rounding the outputs are those of the plain computation (`dedupe_members` off): the senders'
+        mean is one weighted product (`_update`), which needs finite states in masked sender slots.
         Padding is cut first (`_cut_padding`): member columns and entity slots that no row uses. A batch of
         several team sizes (a DAgger minibatch of the curriculum's teams) runs as one batch per padding
         signature (`_padding_groups`), each cut to its own size; the rows' outputs are the same.
@@ -329,47 +358,52 @@ class CommActor(nn.Module):
             obstacles_mask.reshape(mt, *obstacles_mask.shape[2:]),
         )
         distinct = self._distinct_members(parts) if self.dedupe_members and mt > 1 else None
-        if distinct is None:
-            h = self.encode(*parts).reshape(m, t, -1)
-        else:
-            first, member_id = distinct
-            h = self.encode(*(p[first] for p in parts))[member_id].reshape(m, t, -1)
         adj = comm_adjacency(ego, robots_mask, self.local)  # (M, T, T)
         rounds = self.config.comm_rounds
-        if rounds == 0:
-            return ActorOutputs(self.head(h[:, 0]), h[:, 0], None)
-        if rounds > 1:
-            if distinct is None:
-                h = self._rounds(h, ego, adj, rounds - 1)
-            else:
-                h = self._team_rounds(h, ego, adj, member_id.reshape(m, t), rounds - 1)
-        sent = self.msg_h(h).unsqueeze(-3)  # (M, 1, T, H): each sender mapped once
-        h_self = self._update(h[:, :1], ego[:, :1], sent, ego.unsqueeze(-3), adj[:, :1])[:, 0]
+        if distinct is None:
+            h = self.encode(*parts).reshape(m, t, -1)
+            if rounds == 0:
+                return ActorOutputs(self.head(h[:, 0]), h[:, 0], None)
+            h = self._rounds(h, ego, adj, rounds - 1)
+            src, at = h.reshape(mt, -1), torch.arange(mt, device=h.device).reshape(m, t)
+        else:
+            first, member_id = distinct
+            src = self.encode(*(p[first] for p in parts))  # (G, H): each distinct member once
+            at = member_id.reshape(m, t)  # member p of row a is src[at[a, p]]
+            if rounds == 0:
+                return ActorOutputs(self.head(src[at[:, 0]]), src[at[:, 0]], None)
+            if rounds > 1:
+                src, at = self._team_rounds(src, at, ego, adj, rounds - 1)
+        # The last round updates member 0 of each row; every sender is mapped once (W_h h_j + b on src).
+        sent = self.msg_h(src)[at].unsqueeze(-3)  # (M, 1, T, H)
+        h0 = src[at[:, :1]]  # (M, 1, H)
+        h_self = self._update(h0, ego[:, :1], sent, ego.unsqueeze(-3), adj[:, :1])[:, 0]
         return ActorOutputs(self.head(h_self), h_self, None)
+
+    def _team_rounds(self, src, at, ego, adj, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """n rounds updating every member, run on one row per distinct team (rows whose sorted member ids
+        agree): returns the states after them (U T, H) and, per row and member, the index of its state."""
+        m, t = at.shape
+        ids, order = torch.sort(at, dim=1, stable=True)  # (M, T): the team and where each id sits
+        team_of = _row_groups(ids)
+        if int(team_of.max()) + 1 == m:  # no team repeats: every row's rounds
+            h = self._rounds(src[at], ego, adj, n)
+            return h.reshape(m * t, -1), torch.arange(m * t, device=at.device).reshape(m, t)
+        rep = torch.full((int(team_of.max()) + 1,), m, dtype=torch.int64, device=at.device)
+        rep.scatter_reduce_(0, team_of, torch.arange(m, device=at.device), reduce="amin")
+        h_rep = self._rounds(src[at[rep]], ego[rep], adj[rep], n)  # (U, T, H)
+        # member p of row a is the member of the same id in its team's first row: the k-th smallest id of
+        # row a (k = back[a, p]) sits at in_rep[a, k] of that row
+        in_rep = order[rep][team_of]  # (M, T)
+        back = torch.argsort(order, dim=1)
+        pos = torch.gather(in_rep, 1, back)
+        return h_rep.reshape(-1, h_rep.shape[-1]), team_of.unsqueeze(-1) * t + pos
 
     def _rounds(self, h: torch.Tensor, ego: torch.Tensor, adj: torch.Tensor, n: int) -> torch.Tensor:
         """n rounds updating every member of rows (M, T, ...)."""
         for _ in range(n):
             h = self._update(h, ego, self.msg_h(h).unsqueeze(-3), ego.unsqueeze(-3), adj)
         return h
-
-    def _team_rounds(self, h, ego, adj, member_id: torch.Tensor, n: int) -> torch.Tensor:
-        """`_rounds` run on one row per distinct team (rows whose sorted member ids agree) and mapped back:
-        member p of row a takes the state of the same member in its team's first row."""
-        m = h.shape[0]
-        ids, order = torch.sort(member_id, dim=1, stable=True)  # (M, T): the team and where each id sits
-        teams, team_of = torch.unique(ids, dim=0, return_inverse=True)
-        if teams.shape[0] == m:
-            return self._rounds(h, ego, adj, n)
-        rep = torch.full((teams.shape[0],), m, dtype=torch.int64, device=h.device)
-        rep.scatter_reduce_(0, team_of, torch.arange(m, device=h.device), reduce="amin")
-        h_rep = self._rounds(h[rep], ego[rep], adj[rep], n)  # (U, T, H)
-        hidden = h.shape[-1]
-        # the team's states in sorted-id order, then back to each row's own order
-        in_rep = order[rep][team_of]  # (M, T): position in the first row of the k-th smallest id
-        sorted_h = torch.gather(h_rep[team_of], 1, in_rep.unsqueeze(-1).expand(-1, -1, hidden))
-        back = torch.argsort(order, dim=1)  # position in the sorted order of each of the row's members
-        return torch.gather(sorted_h, 1, back.unsqueeze(-1).expand(-1, -1, hidden))
 
 
 __all__ = ["COMM_ARCHS", "COMM_SET_ORDERS", "CommActor", "SetLSTM", "comm_adjacency"]

@@ -152,6 +152,24 @@ def register_bench(bench_sub: argparse._SubParsersAction, formatter_class: type)
     t.add_argument("--json", action="store_true", help="print one JSON object")
     t.set_defaults(func=_bench_train)
 
+    g = bench_sub.add_parser(
+        "dagger",
+        help="time a training config's DAgger iterations: collection and imitation fit",
+        formatter_class=formatter_class,
+        description=(
+            "Run a training config's first imitation stage for a warm-up iteration and then --iterations\n"
+            "timed ones, from fresh weights, and report per iteration the collection (env-steps, the\n"
+            "expert's labels, the actor's inference) and the fit (the imitation epochs over the aggregated\n"
+            "set). The fit grows with the set, so compare actors by its time per minibatch."
+        ),
+        epilog="example:\n  meca bench dagger --config training/study/commc-dagger.yaml --iterations 2 --threads 1",
+    )
+    g.add_argument("--config", required=True, metavar="FILE", help="a training config with a DAgger stage")
+    g.add_argument("--iterations", type=int, default=2, help="timed iterations after one warm-up (default 2)")
+    g.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    g.add_argument("--json", action="store_true", help="print one JSON object")
+    g.set_defaults(func=_bench_dagger)
+
     p = bench_sub.add_parser(
         "actor",
         help="time the actor's PPO forward + backward pass and the movement model's",
@@ -188,6 +206,12 @@ def _bench_train(args: argparse.Namespace) -> int:
     from training.train_cli import run_bench_train
 
     return run_bench_train(args)
+
+
+def _bench_dagger(args: argparse.Namespace) -> int:
+    from training.train_cli import run_bench_dagger
+
+    return run_bench_dagger(args)
 
 
 def _export(args: argparse.Namespace) -> int:

@@ -132,6 +132,7 @@ class DaggerMixin:
         else:
             teams = [_TeamEnv(self.env, self._stage_expert(stage), self.env_obs)]
         succ, eps, samples = 0, 0, 0
+        t_collect = time.perf_counter()
         for team in teams:
             s_, e_, n_ = self._dagger_collect(team, bufs, labels, m_labels, m_masks)
             succ, eps, samples = succ + s_, eps + e_, samples + n_
@@ -146,6 +147,8 @@ class DaggerMixin:
             if team_rows and "block" not in old:  # data of a run before blocks were kept: one row each
                 old = {**old, "block": -1 - np.arange(old["label"].shape[0], dtype=np.int64)}
             self.dagger_data = {k: np.concatenate([old[k], new[k]])[-d.buffer_samples :] for k in new}
+        t_fit = time.perf_counter()
+        self.timers["dagger_collect"] += t_fit - t_collect
         data = {k: torch.from_numpy(v) for k, v in self.dagger_data.items()}
         n = data["label"].shape[0]
         opt = torch.optim.Adam(self.actor.policy_parameters(), lr=d.lr)
@@ -161,6 +164,7 @@ class DaggerMixin:
                 torch.nn.utils.clip_grad_norm_(self.actor.policy_parameters(), c.max_grad_norm)
                 opt.step()
                 losses.append(loss.item())
+        self.timers["dagger_fit"] += time.perf_counter() - t_fit
         out = {"imitation_loss": float(np.mean(losses)), "rollout_success": succ / max(eps, 1)}
         if d.train_movement:
             n_new = new["label"].shape[0]

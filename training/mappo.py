@@ -112,7 +112,14 @@ class Trainer(PPOMixin, DaggerMixin):
         self.teams: list[_TeamEnv] | None = None  # DAgger team envs of the stage (config `teams`)
         self.log_path = self.run_dir / "log.csv"
         self._success_key = "success_strict" if cfg.success_criterion == "strict" else "success_paper"
-        self.timers: dict[str, float] = {"env": 0.0, "rollout": 0.0, "ppo": 0.0, "movement": 0.0}
+        self.timers: dict[str, float] = {
+            "env": 0.0,
+            "rollout": 0.0,
+            "ppo": 0.0,
+            "movement": 0.0,
+            "dagger_collect": 0.0,  # a DAgger iteration's env steps, expert labels and actor inference
+            "dagger_fit": 0.0,  # its imitation epochs over the aggregated set
+        }
 
     # --- environment per stage ---------------------------------------------------------------------------
     def stage_speeds(self, stage: int, n: int) -> list[float]:

@@ -148,6 +148,33 @@ def run_bench_train(args) -> int:
     return 0
 
 
+def run_bench_dagger(args) -> int:
+    from onboard.errors import ConfigError
+    from training.bench import bench_dagger
+    from training.config import load_train_config
+
+    if args.iterations < 1:
+        raise ConfigError(f"--iterations must be at least 1, got {args.iterations}")
+    try:
+        out = bench_dagger(load_train_config(args.config), iterations=args.iterations, threads=args.threads)
+    except ValueError as e:
+        raise ConfigError(f"{args.config}: {e}") from None
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(
+        f"{out['fit_ms_per_minibatch']:,.0f} ms per {out['minibatch']}-sample imitation minibatch, "
+        f"collection {out['collect_agent_samples_per_s']:,.0f} agent-samples/s "
+        f"(arch {out['arch']}, hidden {out['hidden']}, {out['n_envs']} envs, {args.threads} threads)"
+    )
+    for i, r in enumerate(out["iterations"], 1):
+        print(
+            f"  iteration {i}: {r['wall_s']:.1f} s = collect {r['collect_s']:.1f} s + fit {r['fit_s']:.1f} s "
+            f"({r['fit_minibatches']} minibatches over {r['set_samples']:,} samples)"
+        )
+    return 0
+
+
 # Fields a resumed run may take from a new config; everything else must match the checkpoint's config.
 RESTAGE_FIELDS = ("stages", "checkpoint_every_s", "torch_threads", "eval_episodes")
 

@@ -74,6 +74,7 @@ NEEDS_EXTRA = [
     (("bench", "train"), (), "train"),
     (("study", "attention"), ("{tmp}/run",), "train"),
     (("bench", "actor"), (), "train"),
+    (("bench", "dagger"), ("--config", "training/study/commc-dagger.yaml"), "train"),
     (("bench", "recorder"), (), "ground"),
     (("bench", "review"), (), "ground"),
     (("bench", "pettingzoo"), ("--episodes", "1"), "marl"),

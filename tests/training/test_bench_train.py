@@ -1,4 +1,5 @@
-"""`meca bench train`: the default setup and a training config's arch, team and rollout size."""
+"""`meca bench train`: the default setup and a training config's arch, team and rollout size; `meca bench dagger`:
+a config's imitation iterations."""
 
 from __future__ import annotations
 
@@ -32,3 +33,41 @@ def test_every_timed_update_trains_the_actor():
     for config in (None, _tiny(arch="commc")):
         (stage,) = bench_config(updates=3, config=config).stages
         assert (stage.updates, stage.dagger_iters, stage.critic_warmup) == (4, 0, 0)
+
+
+@pytest.mark.slow
+def test_bench_dagger_times_collection_and_fit_of_a_configs_first_imitation_stage(tmp_path, capsys):
+    from training.config import StageConfig
+
+    stages = (
+        StageConfig(target_speed=0.0, updates=2),
+        StageConfig(target_speed=0.4, dagger_iters=3, updates=0),
+    )
+    config = tmp_path / "commc-dagger.yaml"
+    config.write_text(yaml.safe_dump(_tiny(arch="commc", n_envs=6, stages=stages).to_dict()))
+    argv = ["bench", "dagger", "--config", str(config), "--iterations", "2", "--threads", "1"]
+    assert main([*argv, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["arch"], out["target_speed"], out["minibatch"]) == ("commc", 0.4, 512)
+    per_iteration = 25 * 6 * 3  # steps_per_iter x n_envs x robots
+    first, second = out["iterations"]
+    assert (first["agent_samples"], second["agent_samples"]) == (per_iteration, per_iteration)
+    # after the warm-up iteration the set holds two iterations' samples, then three
+    assert (first["set_samples"], second["set_samples"]) == (2 * per_iteration, 3 * per_iteration)
+    assert (first["fit_minibatches"], second["fit_minibatches"]) == (6 * 2, 6 * 3)  # epochs x ceil(set / 512)
+    for r in (first, second):
+        assert r["collect_s"] > 0 and r["fit_s"] > 0 and r["collect_s"] + r["fit_s"] <= r["wall_s"]
+    assert out["fit_ms_per_minibatch"] == pytest.approx(
+        1000 * (first["fit_s"] + second["fit_s"]) / (12 + 18)
+    )
+
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "ms per 512-sample imitation minibatch" in text and "iteration 2:" in text
+
+
+def test_bench_dagger_refuses_a_config_without_an_imitation_stage(tmp_path, capsys):
+    config = tmp_path / "ppo.yaml"
+    config.write_text(yaml.safe_dump(_tiny().to_dict()))
+    assert main(["bench", "dagger", "--config", str(config), "--iterations", "1"]) != 0
+    assert "ppo.yaml: the config has no DAgger stage" in capsys.readouterr().err

@@ -189,6 +189,21 @@ def test_set_lstm_reads_the_visible_entities_whatever_their_slots_hold_or_order(
         assert not torch.allclose(first(x, mask)[3], base[3])  # the order is read
 
 
+def test_set_lstm_of_a_batch_that_sees_every_slot_is_that_of_the_masked_computation():
+    """Every slot visible (CommC rows cut to their entities) reads the LSTM's last state; the same rows with
+    one more, masked, slot take the masked computation: the outputs and gradients agree."""
+    torch.manual_seed(1)
+    lstm = SetLSTM(2, 8, nearest_last=True)
+    x = torch.randn(6, 3, 2, requires_grad=True)
+    junk = torch.randn(6, 1, 2)
+    every = lstm(x, torch.ones(6, 3, dtype=torch.bool))
+    (g_every,) = torch.autograd.grad(every.square().sum(), x)
+    masked = lstm(torch.cat([x, junk], dim=1), torch.tensor([[True] * 3 + [False]] * 6))
+    (g_masked,) = torch.autograd.grad(masked.square().sum(), x)
+    torch.testing.assert_close(every, masked)
+    torch.testing.assert_close(g_every, g_masked)
+
+
 @pytest.fixture(scope="module", params=ARCHS)
 def exported(request, tmp_path_factory):
     arch = request.param
@@ -240,6 +255,29 @@ def test_onnx_runner_matches_the_torch_actor_on_vecenv_states(exported, seed):
     state = random_team_state(3, {"robots": 8, "targets": 3, "obstacles": 4}, seed=seed)
     for g, w in zip(runner_team_outputs(model, state), torch_team_outputs(actor, state), strict=True):
         np.testing.assert_allclose(g, w, rtol=0, atol=1e-4)
+
+
+def test_a_round_reads_nothing_of_its_masked_sender_slots(exported):
+    """The exported round, and the torch round it is made from, give the same next state whatever masked
+    sender slots hold (NaN here); a slot that is not masked does change it."""
+    actor, result = exported
+    model = CommModel(result.path)
+    g = torch.Generator().manual_seed(4)
+    m, s, h = 3, 4, actor.config.hidden
+    hidden, ego = torch.randn(m, h, generator=g), torch.randn(m, spec.EGO_DIM, generator=g)
+    n_hidden, n_ego = torch.randn(m, s, h, generator=g), torch.randn(m, s, spec.EGO_DIM, generator=g)
+    mask = torch.tensor([[1, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 0]], dtype=torch.float32)
+    junk = mask.unsqueeze(-1) > 0.5
+    nan_hidden = torch.where(junk, n_hidden, torch.full_like(n_hidden, float("nan")))
+    nan_ego = torch.where(junk, n_ego, torch.full_like(n_ego, float("nan")))
+    with torch.no_grad():
+        want = actor.round_update(hidden, ego, n_hidden, n_ego, mask)
+        torch.testing.assert_close(actor.round_update(hidden, ego, nan_hidden, nan_ego, mask), want)
+        opened = mask.clone()
+        opened[1, 1] = 1.0
+        assert not torch.allclose(actor.round_update(hidden, ego, n_hidden, n_ego, opened)[1], want[1])
+    got = model.round_update(*(x.numpy() for x in (hidden, ego, nan_hidden, nan_ego, mask)))
+    np.testing.assert_allclose(got, want.numpy(), rtol=0, atol=1e-5)
 
 
 def test_meca_eval_runs_an_exported_comm_model(exported):
