@@ -343,6 +343,7 @@ class Agent:
                     # Also on an unexpected error: the base's last word from this agent is zero velocity.
                     final_mode = "estop" if self.machine.state == state.ESTOP else "stop"
                     self._send_zero(self.clock.now_ns(), final_mode)
+                    _log(rid, f"stopping: last command sent (zero velocity, mode {final_mode}), closing the session")
                     token.undeclare()
         finally:
             self._restore_signals()

@@ -177,6 +177,13 @@ class Harness:
     def log(self) -> str:
         return self.log_path.read_text()
 
+    def exit_code(self, timeout_s: float) -> int:
+        """The process's exit code once it exits; a failure with its log if it has not within timeout_s."""
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the agent did not exit within {timeout_s} s; its log:\n{self.log()}")
+
     def close(self) -> None:
         self._quit.set()
         if self._feeder.is_alive():
@@ -531,13 +538,14 @@ def test_sigterm_sends_a_final_zero_command_and_exits_cleanly_within_one_second(
     time.sleep(0.3)
     t0 = time.monotonic()
     agent.proc.send_signal(signal.SIGTERM)
-    rc = agent.proc.wait(timeout=5)
+    rc = agent.exit_code(timeout_s=5)
     elapsed_s = time.monotonic() - t0
     assert rc == 0, agent.log()
     assert elapsed_s <= 1.0, f"exit took {elapsed_s:.3f} s"
     assert wait_until(lambda: agent.commands.items()[-1][1].mode == "stop", timeout_s=1.0)
     last = agent.commands.items()[-1][1]
     assert is_zero(last)
+    assert "stopping: last command sent (zero velocity, mode stop), closing the session" in agent.log()
     assert "stopped (session closed)" in agent.log()
 
 
@@ -560,7 +568,7 @@ def test_a_scaled_clock_runs_the_policy_faster_than_real_time(agent_factory):
 def test_sigint_also_exits_cleanly(agent: Harness):
     t0 = time.monotonic()
     agent.proc.send_signal(signal.SIGINT)
-    assert agent.proc.wait(timeout=5) == 0
+    assert agent.exit_code(timeout_s=5) == 0
     assert time.monotonic() - t0 <= 1.0
 
 
