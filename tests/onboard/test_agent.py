@@ -355,7 +355,7 @@ def test_a_start_runs_the_first_policy_tick_at_once_and_rephases_the_10_hz_clock
         second = runs[1][0]
         assert 0.07 <= (second - first) * 1e-9 <= 0.17
         agent.send("stop", f"m-{i}")
-        assert agent.wait_state("STOPPED", timeout_s=2.0)
+        assert agent.wait_state("STOPPED", timeout_s=2.0), agent.log()
 
 
 @pytest.mark.slow
