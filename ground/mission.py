@@ -322,7 +322,7 @@ class MissionControl:
             self._on_state(self.snapshot())
 
     def _command(self, kind: str, params: Mapping[str, int | float | str] | None = None) -> None:
-        self._send(self.signer.sign(kind, self.mission_id, params))
+        self.signer.publish(self._send, kind, self.mission_id, params)
         self.sent[kind] += 1
 
     def _end(self, state: str, reason: str, kind: str) -> None:

@@ -559,10 +559,10 @@ def operator_command(
                     if refused:
                         break
                     params = {"time_limit_s": mission.time_limit_s, "success": mission.success}
-                    pub.put(signer.sign("start", mission_id, params))
+                    signer.publish(pub.put, "start", mission_id, params)
                     sent += 1
                 elif kind != "start" and (now - first_send_ns) * 1e-9 <= repeat_s:
-                    pub.put(signer.sign(kind, mission_id))
+                    signer.publish(pub.put, kind, mission_id)
                     sent += 1
                     next_send_ns = now + 50_000_000
             live = [r for r, h in snap.items() if h.health != "lost"]

@@ -53,6 +53,11 @@ class MissionSigner:
 
     seq is max(last + 1, clock()) so it keeps growing across restarts of mission control (agents remember the
     last seq per sender). clock() returns wall time [ns]: pass the process's clock object's method.
+
+    An agent refuses a command whose seq is not above the last it accepted from the sender (a replay), so one
+    sender's commands must go out in the order they were signed: a heartbeat signed after a start on another
+    thread but sent before it would make the agent drop the start. `publish` signs and sends under one lock;
+    `sign` alone is for a sender that sends from one thread.
     """
 
     def __init__(
@@ -64,6 +69,7 @@ class MissionSigner:
         self._clock = clock
         self._last_seq = -1
         self._lock = threading.Lock()
+        self._send_lock = threading.Lock()  # held from signing to sending (`publish`)
 
     def command(
         self, kind: str, mission_id: str, params: Mapping[str, int | float | str] | None = None
@@ -79,6 +85,20 @@ class MissionSigner:
     ) -> bytes:
         """Wire bytes of a new signed command."""
         return sign_mission(self.command(kind, mission_id, params), self._key)
+
+    def publish(
+        self,
+        put: Callable[[bytes], object],
+        kind: str,
+        mission_id: str,
+        params: Mapping[str, int | float | str] | None = None,
+    ) -> bytes:
+        """Sign a new command and hand its bytes to `put` (a zenoh publisher's or session's put) before any
+        other thread can sign one: the signer's commands leave in seq order. Returns the bytes."""
+        with self._send_lock:
+            payload = self.sign(kind, mission_id, params)
+            put(payload)
+        return payload
 
 
 class MissionVerifier:

@@ -214,9 +214,10 @@ class Harness:
         self.last_frame_ns = now
 
     def send(self, kind: str, mission_id: str = "m-1") -> bytes:
-        payload = self.signer.sign(kind, mission_id)
-        self.session.put(keys.mission(FLEET), payload)
-        return payload
+        """Sign and send; the feeder's heartbeats and the test's commands leave in seq order (`publish`)."""
+        return self.signer.publish(
+            lambda payload: self.session.put(keys.mission(FLEET), payload), kind, mission_id
+        )
 
     def put_mission(self, payload: bytes) -> None:
         self.session.put(keys.mission(FLEET), payload)

@@ -379,7 +379,12 @@ class Flight:
                 self._mocap_pub.put(protocol.encode(frame))
             if self._heartbeats.is_set() and time.monotonic() >= next_heartbeat:
                 next_heartbeat = time.monotonic() + 0.1
-                self.zs.session.put(keys.mission(FLEET), self.signer.sign("heartbeat", "m-1"))
+                self.send("heartbeat")
+
+    def send(self, kind: str) -> None:
+        """Sign and send in seq order with the relay thread's heartbeats (`MissionSigner.publish`): a start
+        signed before a heartbeat but sent after it would be refused as a replay."""
+        self.signer.publish(lambda payload: self.zs.session.put(keys.mission(FLEET), payload), kind, "m-1")
 
     def log(self, name: str = "r1") -> str:
         return (self.folder / f"{name}.log").read_text(errors="replace")
@@ -399,7 +404,7 @@ class Flight:
     def start(self) -> int:
         """Sign the start and keep the heartbeats going; returns once r1 runs: its first run command's wall ns."""
         self._heartbeats.set()
-        self.zs.session.put(keys.mission(FLEET), self.signer.sign("start", "m-1"))
+        self.send("start")
         assert wait_until(lambda: self.runs(), timeout_s=10.0), self.log()
         return self.runs()[0][0]
 

@@ -575,6 +575,34 @@ def test_signer_numbers_commands_so_a_restarted_signer_is_still_accepted():
     assert v.verify(restarted.sign("estop", "m1")).kind == "estop"
 
 
+def test_publish_sends_one_signer_s_commands_from_several_threads_in_seq_order():
+    """Two threads (a heartbeat feeder and an operator's commands) share a signer; what reaches `put` is in
+    seq order, so a verifier accepts every command. The put yields the thread between sign and send, where a
+    caller of sign() and put() apart lets the other thread's later command overtake."""
+    import threading
+    import time
+
+    v = MissionVerifier(KEY, fleet=FLEET)
+    signer = MissionSigner(KEY, FLEET, sender="ground")
+    sent: list[bytes] = []
+
+    def put(payload: bytes) -> None:
+        time.sleep(0)  # hand the GIL to the other thread
+        sent.append(payload)
+
+    def feed(kind: str) -> None:
+        for _ in range(300):
+            signer.publish(put, kind, "m1")
+
+    threads = [threading.Thread(target=feed, args=(k,)) for k in ("heartbeat", "stop")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(sent) == 600
+    assert [v.verify(p).kind for p in sent].count("stop") == 300  # none refused as a replay
+
+
 # --- Key expressions ----------------------------------------------------------------------------------------
 
 
