@@ -19,8 +19,8 @@ lint: $(BIN)/meca
 	$(BIN)/ruff check .
 
 # The suite runs on every CPU (pytest-xdist; most tests wait on processes and sockets, so two workers on two
-# cores nearly halve it). The HIL runs and the few tests that load every core share one worker (tests/conftest.py,
-# `--dist loadgroup`). `make test PYTEST_WORKERS=0` runs it in one process.
+# cores nearly halve it). The HIL runs, the few tests that load every core and the real-time latency tests
+# share one worker (tests/conftest.py, `--dist loadgroup`). `make test PYTEST_WORKERS=0` runs it in one process.
 PYTEST_WORKERS ?= auto
 
 test: lint

@@ -30,6 +30,15 @@ HIL_FIXTURES = frozenset({"hil_flights"})
 # With pytest-xdist (`make test`, `--dist loadgroup`) they and the HIL runs share one worker, so no two of them
 # run at once: a HIL run's latency bounds then hold beside the light tests of the other worker.
 HEAVY_FILES = ("tests/training/test_mappo.py", "tests/sim/test_multihost_netns.py")
+# Tests whose bounds are real-time latencies of agent and plant processes (a tick within a period, an exit
+# within a second, replay at its pace): in the same worker, so they never run beside a heavy test either.
+TIMING_FILES = (
+    "tests/onboard/test_agent.py",
+    "tests/onboard/test_command_frame.py",
+    "tests/onboard/test_plausible_mocap.py",
+    "tests/ground/test_replay_foxglove.py",
+    "tests/sim/test_plant_node.py",
+)
 HEAVY_TESTS = frozenset(
     {
         "tests/ground/test_recorder.py::test_ten_robots_status_and_mocap_at_100_hz_for_60_s_are_all_recorded_and_valid"
@@ -39,7 +48,7 @@ HEAVY_TESTS = frozenset(
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Mark the tests of HIL_FIXTURES `hil`, and every `hil` test `slow` too (pyproject.toml registers both),
-    so that `-m "not slow"` leaves every HIL run out; put the HIL and heavy tests in one xdist group."""
+    so that `-m "not slow"` leaves every HIL run out; put the HIL, heavy and timing tests in one xdist group."""
     for item in items:
         uses_hil = HIL_FIXTURES.intersection(getattr(item, "fixturenames", ()))
         if uses_hil and not item.get_closest_marker("hil"):
@@ -47,7 +56,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         if item.get_closest_marker("hil") and not item.get_closest_marker("slow"):
             item.add_marker(pytest.mark.slow)
         path = item.nodeid.split("::", 1)[0]
-        if item.get_closest_marker("hil") or path in HEAVY_FILES or item.nodeid in HEAVY_TESTS:
+        if item.get_closest_marker("hil") or path in HEAVY_FILES + TIMING_FILES or item.nodeid in HEAVY_TESTS:
             item.add_marker(pytest.mark.xdist_group("heavy"))
 
 
