@@ -5,8 +5,8 @@ publication sent with congestion control BLOCK waits there while the slowest lin
 wait_before_close (5 s), and everything else arriving on that link waits behind it. Here a process subscribed
 to the whole fleet (as a recorder is) is stopped with SIGSTOP, and the router's link to it is filled until its
 queues are full: the agent's commands (10 Hz in every state, IDLE included) and statuses (5 Hz) must still
-reach a live subscriber without a gap. A probe afterwards shows that the link was still congested then: a
-blocking publication to it stalls for at least a second.
+reach a live subscriber without a gap. A trickle keeps the queue full meanwhile, and a probe afterwards shows
+that the link was still congested then: a blocking publication to it stalls for at least a second.
 """
 
 from __future__ import annotations
@@ -89,6 +89,8 @@ def test_a_stopped_subscriber_does_not_stall_the_agents_commands_or_statuses(tmp
     procs = {}
     probe = None
     stopped = False
+    trickler = None
+    trickle_stop = threading.Event()
     try:
         assert dead.stdout is not None and dead.stdout.readline().strip() == "subscribed"
         procs = start_real_agents(files, model, tmp_path, (ROBOT,))
@@ -104,6 +106,16 @@ def test_a_stopped_subscriber_does_not_stall_the_agents_commands_or_statuses(tmp
         flood_key = f"meca/{FLEET}/flood"
         for _ in range(FLOOD_BYTES // CHUNK):  # dropped by the router once the dead link's queue is full
             hub.session.put(flood_key, chunk, congestion_control=zenoh.CongestionControl.DROP)
+
+        # On a loaded host the link's task drains the queue into the socket buffers more slowly than the flood
+        # comes, so much of the flood is dropped early and the buffers may still take the rest: a trickle
+        # (3 MB/s, light beside the agent) keeps the queue full until the probes are out.
+        def trickle() -> None:
+            while not trickle_stop.wait(0.01):
+                hub.session.put(flood_key, chunk, congestion_control=zenoh.CongestionControl.DROP)
+
+        trickler = threading.Thread(target=trickle, daemon=True)
+        trickler.start()
 
         t0 = time.monotonic()
         time.sleep(WINDOW_S)
@@ -132,9 +144,13 @@ def test_a_stopped_subscriber_does_not_stall_the_agents_commands_or_statuses(tmp
         sent = time.monotonic()
         for i in range(5):
             pub.put(b"probe %d" % i)
+        trickle_stop.set()
         assert wait_until(lambda: len(probes.times) == 5, timeout_s=15.0), len(probes.times)
         assert probes.times[-1] - sent >= 1.0, probes.times[-1] - sent
     finally:
+        if trickler is not None:
+            trickle_stop.set()
+            trickler.join(timeout=2)
         stop_processes(procs)
         if stopped:
             os.kill(dead.pid, signal.SIGCONT)
