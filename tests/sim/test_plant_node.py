@@ -202,8 +202,9 @@ def test_control_topic_occludes_bad_commands_are_counted_and_targets_wait_for_th
     def counts():
         return plant.truths[-1]["counts"] if plant.truths else {}
 
-    assert wait_until(lambda: counts().get("controls") == 1, timeout_s=3.0)
-    assert counts()["commands_malformed"] == 2 and counts()["controls_rejected"] == 1
+    # every count, as one truth shows them (the counts in the failure message if one never comes)
+    want = {"controls": 1, "controls_rejected": 1, "commands_malformed": 2}
+    assert wait_until(lambda: all(counts().get(k) == v for k, v in want.items()), timeout_s=3.0), counts()
     n = len(plant.frames)
     time.sleep(0.3)
     assert all("r4" not in {b.name for b in f.bodies} for f in plant.frames[n + 2 :])  # hidden now
