@@ -169,8 +169,8 @@ def run_bench_dagger(args) -> int:
     )
     for i, r in enumerate(out["iterations"], 1):
         print(
-            f"  iteration {i}: {r['wall_s']:.1f} s = collect {r['collect_s']:.1f} s + fit {r['fit_s']:.1f} s "
-            f"({r['fit_minibatches']} minibatches over {r['set_samples']:,} samples)"
+            f"  iteration {i}: {r['wall_s']:.1f} s, of which collection {r['collect_s']:.1f} s and fit "
+            f"{r['fit_s']:.1f} s ({r['fit_minibatches']} minibatches over {r['set_samples']:,} samples)"
         )
     return 0
 
