@@ -259,10 +259,13 @@ def test_a_flood_of_256_body_frames_at_1_khz_leaves_the_command_period_at_100_ms
     assert rate_hz >= 800
     for period in flood:
         assert 0.9 * PERIOD_MS <= statistics.median(period) <= 1.1 * PERIOD_MS
-        # A flood that slowed the agent would stretch period after period; one stretched period alone is the
-        # host (the suite's other worker took the core for a moment: 116 ms seen once on 2 cores).
-        assert (period > 1.1 * PERIOD_MS).sum() <= 1, period
-        assert period.max() <= 1.5 * PERIOD_MS
+        # A flood that slowed the agent would stretch period after period. The ticks keep a fixed schedule, so
+        # a tick the host delayed (the suite's other worker, or a training run, took the core for a moment:
+        # 116 ms seen on 2 cores) makes one long period and a short one after it, never two long in a row.
+        stretched = period > 1.1 * PERIOD_MS
+        assert not (stretched[1:] & stretched[:-1]).any(), period
+        assert stretched.mean() <= 0.2, period
+        assert period.max() <= 1.5 * PERIOD_MS, period
     # The flood arrived and was not decoded: almost every frame was replaced before a tick took it.
     assert after.dropped - before.dropped >= 0.9 * n
     assert after.malformed == before.malformed
