@@ -155,10 +155,10 @@ def run_bench_dagger(args) -> int:
 
     if args.iterations < 1:
         raise ConfigError(f"--iterations must be at least 1, got {args.iterations}")
-    try:
-        out = bench_dagger(load_train_config(args.config), iterations=args.iterations, threads=args.threads)
-    except ValueError as e:
-        raise ConfigError(f"{args.config}: {e}") from None
+    config = load_train_config(args.config)
+    if not any(st.dagger_iters > 0 for st in config.stages):
+        raise ConfigError(f"{args.config}: the config has no DAgger stage (no stage with dagger_iters > 0)")
+    out = bench_dagger(config, iterations=args.iterations, threads=args.threads)
     if args.json:
         print(json.dumps(out))
         return 0
