@@ -75,13 +75,18 @@ def bench_train(
     }
 
 
+def first_dagger_stage(config: TrainConfig) -> StageConfig | None:
+    """The config's first stage with DAgger iterations, the one `bench_dagger` runs (None: there is none)."""
+    return next((st for st in config.stages if st.dagger_iters > 0), None)
+
+
 def bench_dagger(config: TrainConfig, iterations: int = 2, threads: int = 1) -> dict:
     """Time `iterations` DAgger iterations (after one warm-up) of a training config's first imitation stage:
     its arch, teams, observation pads and env slots, at that stage's target speed, from fresh weights. Each
     iteration collects its env-steps (the beta-mixed policy, the expert's labels) and fits the actor on the
     aggregated set; the fit grows with that set (up to `dagger.buffer_samples`), so the figure to compare
     between actors is the time per imitation minibatch."""
-    first = next((st for st in config.stages if st.dagger_iters > 0), None)
+    first = first_dagger_stage(config)
     if first is None:
         raise ValueError("the config has no DAgger stage (no stage with dagger_iters > 0)")
     cfg = dataclasses.replace(

@@ -150,13 +150,13 @@ def run_bench_train(args) -> int:
 
 def run_bench_dagger(args) -> int:
     from onboard.errors import ConfigError
-    from training.bench import bench_dagger
+    from training.bench import bench_dagger, first_dagger_stage
     from training.config import load_train_config
 
     if args.iterations < 1:
         raise ConfigError(f"--iterations must be at least 1, got {args.iterations}")
     config = load_train_config(args.config)
-    if not any(st.dagger_iters > 0 for st in config.stages):
+    if first_dagger_stage(config) is None:
         raise ConfigError(f"{args.config}: the config has no DAgger stage (no stage with dagger_iters > 0)")
     out = bench_dagger(config, iterations=args.iterations, threads=args.threads)
     if args.json:
