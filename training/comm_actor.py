@@ -109,12 +109,10 @@ def _cut_padding(ego, robots, robots_mask, targets, targets_mask, obstacles, obs
     )
 
 
-def _row_groups(rows: torch.Tensor) -> torch.Tensor:
+def _row_groups(rows: torch.Tensor, proj: torch.Tensor) -> torch.Tensor:
     """(M, T) int64 -> (M,) the group of each row, equal rows in one group (`torch.unique(dim=0)`'s inverse,
-    without its row-by-row comparisons): rows hashed by a fixed random projection in float64, the grouping
-    checked exactly, and the exact grouping taken if a hash collided."""
-    gen = torch.Generator().manual_seed(rows.shape[1])
-    proj = (torch.rand(rows.shape[1], generator=gen, dtype=torch.float64) + 0.5).to(rows.device)
+    without its row-by-row comparisons): rows hashed by `proj`, a fixed random (T,) float64 projection, the
+    grouping checked exactly, and the exact grouping taken if a hash collided."""
     _, group = torch.unique(rows.double() @ proj, return_inverse=True)
     first = torch.full((int(group.max()) + 1,), rows.shape[0], dtype=torch.int64, device=rows.device)
     first.scatter_reduce_(0, group, torch.arange(rows.shape[0], device=rows.device), reduce="amin")
@@ -186,7 +184,7 @@ class CommActor(nn.Module):
         self.gru_h = nn.Linear(H, 3 * H)
         self.policy_head = _mlp([H, H, spec.N_ACTIONS], last_activation=False)
         self.dedupe_members = True  # compute what a batch repeats once, without its padding (`outputs_flat`)
-        self._projections: dict[int, torch.Tensor] = {}  # row hashes of `_distinct_members`, per width
+        self._projections: dict[int, torch.Tensor] = {}  # row hashes (`_distinct_members`, teams), per width
         with torch.no_grad():
             self.policy_head[-1].weight.mul_(_POLICY_OUT_GAIN)
             self.policy_head[-1].bias.zero_()
@@ -385,7 +383,7 @@ class CommActor(nn.Module):
         agree): returns the states after them (U T, H) and, per row and member, the index of its state."""
         m, t = at.shape
         ids, order = torch.sort(at, dim=1, stable=True)  # (M, T): the team and where each id sits
-        team_of = _row_groups(ids)
+        team_of = _row_groups(ids, self._hash_projection(t, at.device))
         if int(team_of.max()) + 1 == m:  # no team repeats: every row's rounds
             h = self._rounds(src[at], ego, adj, n)
             return h.reshape(m * t, -1), torch.arange(m * t, device=at.device).reshape(m, t)
