@@ -177,7 +177,6 @@ def test_manifest_lists_the_file_with_its_sha256_and_replaces_by_name(exported, 
     assert PolicyModel(path, manifest=manifest).manifest_entry["name"] == "second"
 
 
-
 def test_a_manifest_keeps_the_comment_that_opens_it(exported, tmp_path):
     _, path = exported
     meta = {p.key: p.value for p in onnx.load(path).metadata_props}
