@@ -27,28 +27,34 @@ HIL_FIXTURES = frozenset({"hil_flights"})
 
 
 # Tests that load every core for seconds (torch training on two threads, 10 robots at 100 Hz for a minute).
-# With pytest-xdist (`make test`, `--dist loadgroup`) they and the HIL runs share one worker, so no two of them
-# run at once: a HIL run's latency bounds then hold beside the light tests of the other worker.
+# With pytest-xdist (`--dist loadgroup`) they share one worker, so no two of them run at once.
 HEAVY_FILES = ("tests/training/test_mappo.py", "tests/sim/test_multihost_netns.py")
-# Tests whose bounds are real-time latencies of agent and plant processes (a tick within a period, an exit
-# within a second, replay at its pace): in the same worker, so they never run beside a heavy test either.
-TIMING_FILES = (
-    "tests/onboard/test_agent.py",
-    "tests/onboard/test_command_frame.py",
-    "tests/onboard/test_plausible_mocap.py",
-    "tests/ground/test_replay_foxglove.py",
-    "tests/sim/test_plant_node.py",
-)
 HEAVY_TESTS = frozenset(
     {
         "tests/ground/test_recorder.py::test_ten_robots_status_and_mocap_at_100_hz_for_60_s_are_all_recorded_and_valid"
     }
 )
+# Tests whose bounds are real-time latencies of agent, base and plant processes (a tick within a period, a
+# wheel command within 0.2 s of the watchdog, an exit within a second, replay at its pace). With the HIL runs
+# they are `realtime` tests: `make test` runs them after the rest, one at a time, on an otherwise idle host. On
+# two cores a neighbouring test's process tree can hold a core for hundreds of milliseconds (a HIL command
+# latency p99 of 280 ms and mocap-flood tick periods of 150 ms were seen with both workers busy), so a bound
+# that holds on the robot's computer would fail on the test host's load instead of on the code.
+REALTIME_FILES = (
+    "tests/onboard/test_agent.py",
+    "tests/onboard/test_base_driver.py",
+    "tests/onboard/test_command_frame.py",
+    "tests/onboard/test_plausible_mocap.py",
+    "tests/ground/test_replay_foxglove.py",
+    "tests/sim/test_plant_node.py",
+)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Mark the tests of HIL_FIXTURES `hil`, and every `hil` test `slow` too (pyproject.toml registers both),
-    so that `-m "not slow"` leaves every HIL run out; put the HIL, heavy and timing tests in one xdist group."""
+    """Mark the tests of HIL_FIXTURES `hil`, every `hil` test `slow` too, and the HIL tests and those of
+    REALTIME_FILES `realtime` (pyproject.toml registers all three), so that `-m "not slow"` leaves every HIL run
+    out and `-m "not realtime"` / `-m realtime` split the suite as `make test` runs it. The heavy, HIL and
+    realtime tests share one xdist group: a plain `pytest -n auto --dist loadgroup` never runs two at once."""
     for item in items:
         uses_hil = HIL_FIXTURES.intersection(getattr(item, "fixturenames", ()))
         if uses_hil and not item.get_closest_marker("hil"):
@@ -56,7 +62,9 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         if item.get_closest_marker("hil") and not item.get_closest_marker("slow"):
             item.add_marker(pytest.mark.slow)
         path = item.nodeid.split("::", 1)[0]
-        if item.get_closest_marker("hil") or path in HEAVY_FILES + TIMING_FILES or item.nodeid in HEAVY_TESTS:
+        if item.get_closest_marker("hil") or path in REALTIME_FILES:
+            item.add_marker(pytest.mark.realtime)
+        if item.get_closest_marker("realtime") or path in HEAVY_FILES or item.nodeid in HEAVY_TESTS:
             item.add_marker(pytest.mark.xdist_group("heavy"))
 
 
