@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import tempfile
 import time
+from pathlib import Path
 
 import torch
 
@@ -123,6 +124,20 @@ def bench_dagger(config: TrainConfig, iterations: int = 2, threads: int = 1) -> 
                     "fit_ms_per_minibatch": 1000 * tr.timers["dagger_fit"] / minibatches,
                 }
             )
+        # the run's resumable checkpoint with the aggregated set, written and read back as a training run does
+        path = Path(tmp) / "checkpoint.pt"
+        t0 = time.perf_counter()
+        tr.save(path)
+        save_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        tr.load(path)
+        checkpoint = {
+            "set_samples": tr.dagger_data["label"].shape[0],
+            "set_bytes": sum(a.nbytes for a in tr.dagger_data.values()),
+            "bytes": path.stat().st_size,
+            "save_s": save_s,
+            "load_s": time.perf_counter() - t0,
+        }
     collect = sum(r["collect_s"] for r in rows)
     return {
         "arch": cfg.arch,
@@ -134,7 +149,10 @@ def bench_dagger(config: TrainConfig, iterations: int = 2, threads: int = 1) -> 
         "torch": torch.__version__,
         "minibatch": d.minibatch,
         "iterations": rows,
-        "fit_ms_per_minibatch": sum(r["fit_s"] for r in rows) * 1000 / sum(r["fit_minibatches"] for r in rows),
+        "fit_ms_per_minibatch": sum(r["fit_s"] for r in rows)
+        * 1000
+        / sum(r["fit_minibatches"] for r in rows),
         "collect_s_per_iteration": collect / len(rows),
         "collect_agent_samples_per_s": sum(r["agent_samples"] for r in rows) / collect,
+        "checkpoint": checkpoint,
     }

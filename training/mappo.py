@@ -265,7 +265,7 @@ class Trainer(PPOMixin, DaggerMixin):
             np_rng=self.rng.bit_generator.state,
             env=pickle.dumps((self.env, self.env_obs, self.expert)) if self.env is not None else None,
             teams=pickle.dumps(self.teams) if self.teams is not None else None,
-            dagger_data=_npz_bytes(self.dagger_data) if self.dagger_data is not None else None,
+            dagger_data=_data_tensors(self.dagger_data) if self.dagger_data is not None else None,
             best_actor=self.best_actor,
         )
 
@@ -299,7 +299,7 @@ class Trainer(PPOMixin, DaggerMixin):
             self.teams = pickle.loads(ck["teams"])
         self.best_actor = ck.get("best_actor")
         if ck.get("dagger_data") is not None:
-            self.dagger_data = dict(np.load(io.BytesIO(ck["dagger_data"])))
+            self.dagger_data = _data_arrays(ck["dagger_data"])
 
     # --- the loop ----------------------------------------------------------------------------------------
     def _log(self, row: dict) -> None:
@@ -439,10 +439,18 @@ class Trainer(PPOMixin, DaggerMixin):
         self.teams = None
 
 
-def _npz_bytes(data: dict[str, np.ndarray]) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **data)
-    return buf.getvalue()
+def _data_tensors(data: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """The imitation data set as tensors sharing its arrays' memory. torch.save writes a tensor's storage as it
+    is; the same arrays as one npz `bytes` part went through pickle protocol 2 as a latin-1 string, larger on
+    disk and several times slower to save and to load (docs/results.md, `meca bench dagger`)."""
+    return {name: torch.from_numpy(np.ascontiguousarray(array)) for name, array in data.items()}
+
+
+def _data_arrays(part: dict[str, torch.Tensor] | bytes) -> dict[str, np.ndarray]:
+    """The imitation data set of a checkpoint: tensors, or the npz bytes of checkpoints written before."""
+    if isinstance(part, bytes):
+        return dict(np.load(io.BytesIO(part)))
+    return {name: tensor.numpy() for name, tensor in part.items()}
 
 
 def trainer_from_checkpoint(path: Path, run_dir: Path) -> Trainer:

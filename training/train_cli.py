@@ -172,6 +172,11 @@ def run_bench_dagger(args) -> int:
             f"  iteration {i}: {r['wall_s']:.1f} s, of which collection {r['collect_s']:.1f} s and fit "
             f"{r['fit_s']:.1f} s ({r['fit_minibatches']} minibatches over {r['set_samples']:,} samples)"
         )
+    ck = out["checkpoint"]
+    print(
+        f"  checkpoint with the {ck['set_samples']:,}-sample set: {ck['bytes'] / 1e6:,.1f} MB, "
+        f"saved in {ck['save_s']:.2f} s, loaded in {ck['load_s']:.2f} s"
+    )
     return 0
 
 

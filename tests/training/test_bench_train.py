@@ -16,7 +16,9 @@ from tests.training.test_mappo import _tiny
 def test_bench_train_times_the_ppo_updates_of_a_config(tmp_path, capsys):
     config = tmp_path / "commc.yaml"
     config.write_text(yaml.safe_dump(_tiny(arch="commc", n_envs=8, init_actor="missing.pt").to_dict()))
-    assert main(["bench", "train", "--config", str(config), "--updates", "1", "--threads", "1", "--json"]) == 0
+    assert (
+        main(["bench", "train", "--config", str(config), "--updates", "1", "--threads", "1", "--json"]) == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert (out["arch"], out["hidden"], out["n_envs"], out["threads"]) == ("commc", 32, 8, 1)
     assert out["samples"] == 20 * 8 * 3  # one update: n_steps x n_envs x robots
@@ -57,13 +59,18 @@ def test_bench_dagger_times_collection_and_fit_of_a_configs_first_imitation_stag
     assert (first["fit_minibatches"], second["fit_minibatches"]) == (6 * 2, 6 * 3)  # epochs x ceil(set / 512)
     for r in (first, second):
         assert r["collect_s"] > 0 and r["fit_s"] > 0 and r["collect_s"] + r["fit_s"] <= r["wall_s"]
-    assert out["fit_ms_per_minibatch"] == pytest.approx(
-        1000 * (first["fit_s"] + second["fit_s"]) / (12 + 18)
-    )
+    assert out["fit_ms_per_minibatch"] == pytest.approx(1000 * (first["fit_s"] + second["fit_s"]) / (12 + 18))
+
+    ck = out["checkpoint"]
+    assert ck["set_samples"] == 3 * per_iteration and ck["save_s"] > 0 and ck["load_s"] > 0
+    assert (
+        ck["set_bytes"] <= ck["bytes"] <= ck["set_bytes"] + 2_000_000
+    )  # the set's arrays as they are, and the rest
 
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "ms per 512-sample imitation minibatch" in text and "iteration 2:" in text
+    assert f"checkpoint with the {3 * per_iteration:,}-sample set:" in text
 
 
 def test_bench_dagger_refuses_a_config_without_an_imitation_stage(tmp_path, capsys):

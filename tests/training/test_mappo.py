@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 
+import numpy as np
 import pytest
 import torch
 
+from training.checkpoint import load_checkpoint, save_checkpoint
 from training.config import DaggerConfig, StageConfig, TrainConfig
 from training.mappo import Trainer, trainer_from_checkpoint
 
@@ -148,8 +151,27 @@ def test_dagger_teams_split_the_env_slots_and_share_one_data_set(tmp_path):
     assert tr.dagger_data["robots"].shape[1:] == (8, 4)
     resumed = trainer_from_checkpoint(tmp_path / "checkpoint.pt", tmp_path / "r")
     assert [t.env.n_robots for t in resumed.teams] == [6, 9, 8]
+    _assert_same_data(resumed.dagger_data, tr.dagger_data)
+    # a checkpoint written before the set was stored as tensors holds it as npz bytes: it still resumes
+    ck = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert all(isinstance(v, torch.Tensor) for v in ck["dagger_data"].values())
+    buf = io.BytesIO()
+    np.savez(buf, **{k: v.numpy() for k, v in ck["dagger_data"].items()})
+    save_checkpoint(
+        tmp_path / "old.pt",
+        **{**{k: v for k, v in ck.items() if k != "format"}, "dagger_data": buf.getvalue()},
+    )
+    _assert_same_data(
+        trainer_from_checkpoint(tmp_path / "old.pt", tmp_path / "o").dagger_data, tr.dagger_data
+    )
     resumed.run(max_updates=1)
     assert resumed.state.agent_samples == 2 * 5 * 3 * (6 + 9 + 8)
+
+
+def _assert_same_data(got: dict, want: dict) -> None:
+    assert sorted(got) == sorted(want)
+    for name, array in want.items():
+        assert got[name].dtype == array.dtype and np.array_equal(got[name], array), name
 
 
 def test_a_bad_team_or_a_missing_init_actor_is_refused(tmp_path):
