@@ -34,18 +34,23 @@ HEAVY_TESTS = frozenset(
         "tests/ground/test_recorder.py::test_ten_robots_status_and_mocap_at_100_hz_for_60_s_are_all_recorded_and_valid"
     }
 )
-# Tests whose bounds are real-time latencies of agent, base and plant processes (a tick within a period, a
-# wheel command within 0.2 s of the watchdog, an exit within a second, replay at its pace). With the HIL runs
-# they are `realtime` tests: `make test` runs them after the rest, one at a time, on an otherwise idle host. On
-# two cores a neighbouring test's process tree can hold a core for hundreds of milliseconds (a HIL command
-# latency p99 of 280 ms and mocap-flood tick periods of 150 ms were seen with both workers busy), so a bound
-# that holds on the robot's computer would fail on the test host's load instead of on the code.
+# Tests whose bounds are real-time latencies of agent, base, station and plant processes (a tick within a
+# period, a wheel command within 0.2 s of the watchdog, a killed agent flagged within 0.5 s, a mission timed out
+# within a policy period, replay at its pace). With the HIL runs they are `realtime` tests: `make test` runs
+# them after the rest, one at a time, on an otherwise idle host. On two cores a neighbouring test's process tree
+# can hold a core for hundreds of milliseconds (a HIL command latency p99 of 280 ms and mocap-flood tick periods
+# of 150 ms were seen with both workers busy), so a bound that holds on the robot's computer would fail on the
+# test host's load instead of on the code.
 REALTIME_FILES = (
     "tests/onboard/test_agent.py",
     "tests/onboard/test_base_driver.py",
     "tests/onboard/test_command_frame.py",
     "tests/onboard/test_plausible_mocap.py",
+    "tests/onboard/test_router_restart_mission.py",
+    "tests/ground/test_mission_cli.py",
     "tests/ground/test_replay_foxglove.py",
+    "tests/ground/test_roster.py",
+    "tests/ground/test_station.py",
     "tests/sim/test_plant_node.py",
 )
 
