@@ -156,3 +156,30 @@ models:
     target_escape: vertex-f2.5-axis-s0.5
     software_version: meca-hil 0.1.0
     graph: reference
+- name: study_gat
+  file: study_gat/model.onnx
+  sha256: 2acca54a92281fbfa04732f9d06c3e678edede71b5c23eb8d22ea0f1d929e91f
+  created: '2026-12-18T00:34:27+00:00'
+  arch: gat
+  metadata:
+    obs_layout_version: '1'
+    obs_keys: ego,robots,robots_mask,targets,targets_mask,obstacles,obstacles_mask
+    dt_s: '0.1'
+    robot_max_speed_mps: '1.0'
+    accel_mps2: '5.0'
+    damping: '0.25'
+    visual_radius_m: '1.6'
+    n_actions: '5'
+    pad_robots: '9'
+    pad_targets: '3'
+    pad_obstacles: '6'
+    arch: gat
+    hidden: '128'
+    use_entity_velocity: 'false'
+    movement_model: none
+    actor_config: '{"arch": "gat", "hidden": 128, "leaky_relu_slope": 0.2, "movement_target_frame": false, "use_entity_velocity":
+      false}'
+    train_config_sha256: 1f11362d934f1cdba33c62ad2b07ee19bd683913c103678149c63a02fb8d5fea
+    target_escape: vertex-f2.5-axis-s0.5
+    software_version: meca-hil 0.1.0
+    graph: reference
