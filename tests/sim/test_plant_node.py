@@ -238,7 +238,10 @@ def test_a_scaled_clock_runs_the_plant_faster_than_real_time(start_plant):
     # 100 Hz of clock time is 400 frames per wall second at 4x; a loaded CI machine makes the plant skip
     # captures it is too late for (counted as overruns), so only "clearly faster than real time" is asserted
     assert 200.0 < (n1 - n0) / (w1 - w0) < 480.0
-    assert plant.frames[-1].t_ns == pytest.approx(clock.now_ns(), abs=50_000_000)  # stamped in clock ns
+    # stamped in clock ns: wall-clock stamps would be (4 - 1) x the wall time since the epoch, over 1.5 s, away;
+    # 0.25 s of clock (60 ms of wall time) leaves room for the frame's delivery on a loaded host
+    assert plant.frames[-1].t_ns == pytest.approx(clock.now_ns(), abs=250_000_000)
+    assert abs(plant.frames[-1].t_ns - time.time_ns()) > 1_000_000_000
     x0 = plant.position("r1")[0]
     pub = plant.session.declare_publisher(keys.robot_cmd(FLEET, "r1"))
     for seq in range(5):  # 10 Hz of clock time for 0.5 clock seconds
