@@ -38,9 +38,9 @@ HEAVY_TESTS = frozenset(
 # period, a wheel command within 0.2 s of the watchdog, a killed agent flagged within 0.5 s, a mission timed out
 # within a policy period, replay at its pace). With the HIL runs they are `realtime` tests: `make test` runs
 # them after the rest, one at a time, on an otherwise idle host. On two cores a neighbouring test's process tree
-# can hold a core for hundreds of milliseconds (a HIL command latency p99 of 280 ms and mocap-flood tick periods
-# of 150 ms were seen with both workers busy), so a bound that holds on the robot's computer would fail on the
-# test host's load instead of on the code.
+# can hold a core for hundreds of milliseconds, enough to break a HIL command-latency bound or stretch an
+# agent's tick: a bound that holds on the robot's computer would then fail on the test host's load, not on the
+# code.
 REALTIME_FILES = (
     "tests/onboard/test_agent.py",
     "tests/onboard/test_base_driver.py",
