@@ -139,6 +139,7 @@ def bench_dagger(config: TrainConfig, iterations: int = 2, threads: int = 1) -> 
             "load_s": time.perf_counter() - t0,
         }
     collect = sum(r["collect_s"] for r in rows)
+    fit_ms = 1000 * sum(r["fit_s"] for r in rows)
     return {
         "arch": cfg.arch,
         "hidden": cfg.hidden,
@@ -149,9 +150,7 @@ def bench_dagger(config: TrainConfig, iterations: int = 2, threads: int = 1) -> 
         "torch": torch.__version__,
         "minibatch": d.minibatch,
         "iterations": rows,
-        "fit_ms_per_minibatch": sum(r["fit_s"] for r in rows)
-        * 1000
-        / sum(r["fit_minibatches"] for r in rows),
+        "fit_ms_per_minibatch": fit_ms / sum(r["fit_minibatches"] for r in rows),
         "collect_s_per_iteration": collect / len(rows),
         "collect_agent_samples_per_s": sum(r["agent_samples"] for r in rows) / collect,
         "checkpoint": checkpoint,

@@ -63,9 +63,8 @@ def test_bench_dagger_times_collection_and_fit_of_a_configs_first_imitation_stag
 
     ck = out["checkpoint"]
     assert ck["set_samples"] == 3 * per_iteration and ck["save_s"] > 0 and ck["load_s"] > 0
-    assert (
-        ck["set_bytes"] <= ck["bytes"] <= ck["set_bytes"] + 2_000_000
-    )  # the set's arrays as they are, and the rest
+    # the file holds the set's arrays as they are, and the networks and optimizers of the tiny config
+    assert ck["set_bytes"] <= ck["bytes"] <= ck["set_bytes"] + 2_000_000
 
     assert main(argv) == 0
     text = capsys.readouterr().out
